@@ -1,0 +1,49 @@
+# SCALE-COMM ROS: every target bootstraps .venv itself on a fresh machine (idempotent).
+#   make demo   the main job (see README)
+#   make test   the whole test suite (what CI runs)
+#   make bench  the benchmarks whose figures go to BENCHMARKS.md
+SHELL := /bin/bash
+PYTHON_BOOT ?= python3.11
+VENV := .venv
+PY := $(VENV)/bin/python
+# The stamp is rebuilt only when the pins or the message definitions change.
+STAMP := $(VENV)/.stamp-deps
+MSG_STAMP := $(VENV)/.stamp-msgs
+MSG_FILES := $(wildcard msg_schemas/msg/*.msg) msg_schemas/CMakeLists.txt msg_schemas/package.xml
+
+# Never let any ROS process of ours reach beyond this machine.
+export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
+export MPLBACKEND := Agg
+
+.PHONY: setup demo test bench bench-repr bench-ppo lint clean
+
+setup: $(STAMP) $(MSG_STAMP)
+
+$(STAMP): requirements.txt setup.py
+	@command -v $(PYTHON_BOOT) >/dev/null 2>&1 || { echo "error: $(PYTHON_BOOT) not found; install Python 3.11 (ROS 2 Jazzy wheels are cp311 only)" >&2; exit 1; }
+	@test -x $(PY) || $(PYTHON_BOOT) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip >/dev/null
+	$(PY) -m pip install --quiet -r requirements.txt 2>&1 | grep -v "is ignored: it is neither a file nor a directory" || true
+	@$(PY) -c "import torch, sys; sys.exit(0 if '+cpu' in torch.__version__ or not torch.cuda.is_available() else 1)" || { echo "error: a CUDA torch build got installed; expected the pinned CPU build" >&2; exit 1; }
+	$(PY) -m pip install --quiet --no-deps --no-build-isolation -e . >/dev/null
+	@touch $@
+
+$(MSG_STAMP): $(STAMP) $(MSG_FILES) tools/build_msgs.sh
+	bash tools/build_msgs.sh $(VENV)
+	@touch $@
+
+demo: setup
+	$(PY) -m sim_world.demo
+
+test: setup
+	$(PY) -m ruff check .
+	$(PY) -m pytest -q tests
+
+bench: setup
+	$(PY) bench/sim_speed.py
+
+lint: setup
+	$(PY) -m ruff check .
+
+clean:
+	rm -rf build install log runs .pytest_cache

@@ -1,0 +1,125 @@
+"""Configuration of the warehouse world: one dataclass per component, all loadable from YAML.
+
+Time scale: one decision step is ``PhysicsConfig.step_seconds`` = 1.0 simulated second, split into
+``substeps`` = 5 physics steps of 0.2 s; the low-level controller runs at every physics step. At
+``max_speed`` = 1.0 m/s a delivery (drive to a pickup, then to a corner drop-off) takes about 20-30
+decision steps on the ``small`` layout, which gives the paper's order of magnitude of roughly a
+dozen deliveries per robot in a 300-step episode.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, is_dataclass
+from pathlib import Path
+
+from sim_world.lidar import LidarConfig
+
+
+@dataclass
+class PhysicsConfig:
+    """Robot dynamics and the clock."""
+
+    step_seconds: float = 1.0
+    """Simulated seconds per decision step."""
+    substeps: int = 5
+    """Physics (and controller) steps per decision step."""
+    max_speed: float = 1.0
+    """Speed limit of a robot [m/s]."""
+    max_accel: float = 1.5
+    """Acceleration limit of a robot [m/s^2]."""
+    arrive_radius: float = 0.35
+    """A robot within this distance of its pickup or drop-off has arrived [m]."""
+    yield_distance: float = 1.2
+    """A robot this close ahead (centre to centre) [m] makes a lower-priority robot slow down."""
+    yield_cone_deg: float = 60.0
+    """Half-angle of the 'ahead' cone used for yielding and the congestion label [deg]."""
+    sidestep: float = 0.35
+    """Lateral speed fraction to the right when a robot is ahead, so that aisles pass two-way."""
+    lookahead_cells: int = 2
+    """Next-hop lookahead on the path when steering."""
+
+
+@dataclass
+class TaskConfig:
+    """Pickup -> drop job arrivals."""
+
+    arrival_rate: float = 0.4
+    """Poisson rate of new tasks per decision step (all robots together)."""
+    initial_tasks: int = 4
+    """Open tasks at reset."""
+    candidate_pool: int = 8
+    """Candidates come from this many oldest open tasks (the queue head); 0 = all open tasks."""
+    max_open_tasks: int = 20
+    """Open (not yet picked) tasks at most; arrivals beyond it are turned away and counted."""
+
+
+@dataclass
+class RewardConfig:
+    """Shaped per-agent rewards, as the paper lists them."""
+
+    assign: float = 0.1
+    """Taking an open task."""
+    pickup: float = 0.5
+    """Picking up the load of the own task."""
+    deliver: float = 1.0
+    """Delivering the load to its drop-off."""
+    unassigned: float = -0.05
+    """Per step without a task while open tasks wait."""
+    collision: float = -0.2
+    """Per new contact with a robot or a shelf/wall."""
+    conflict: float = -0.1
+    """Losing a task to a robot that chose it in the same step."""
+    invalid: float = -0.05
+    """Choosing an empty or held slot while idle (treated as skip)."""
+
+
+@dataclass
+class WarehouseConfig:
+    """Everything that defines a warehouse world; ``WarehouseEnv(WarehouseConfig())``."""
+
+    layout: str = "small"
+    """Preset name (small, medium, large) or path to a layout YAML file."""
+    episode_steps: int = 300
+    """Decision steps per episode (the paper: 300)."""
+    num_candidates: int = 8
+    """K: candidate task slots in each observation; actions are 0..K-1 and K = skip."""
+    seed: int = 0
+    """Seed of the task process and sensor noise (reset(seed=...) overrides it)."""
+    age_scale: float = 100.0
+    """Steps that normalise task age in observations."""
+    physics: PhysicsConfig = field(default_factory=PhysicsConfig)
+    """Robot dynamics and the time scale."""
+    tasks: TaskConfig = field(default_factory=TaskConfig)
+    """Task arrivals."""
+    rewards: RewardConfig = field(default_factory=RewardConfig)
+    """Reward constants."""
+    lidar: LidarConfig = field(default_factory=LidarConfig)
+    """LiDAR beams, range, noise and the pooled bins the policy sees."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> WarehouseConfig:
+        return _from_dict(cls, data)
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> WarehouseConfig:
+        import yaml
+
+        with open(path) as f:
+            return cls.from_dict(yaml.safe_load(f) or {})
+
+
+def _from_dict(cls, data: dict):
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"{cls.__name__}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
+    kwargs = {}
+    for name, value in data.items():
+        default = getattr(cls(), name) if name in known else None
+        kwargs[name] = _from_dict(type(default), value) if is_dataclass(default) else value
+    return cls(**kwargs)

@@ -1,0 +1,52 @@
+"""Headless 3-robot warehouse episode with the greedy heuristic: KPIs and pictures.
+
+    python -m sim_world.demo [--policy greedy] [--seed 0] [--out out/]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from sim_world.config import WarehouseConfig
+from sim_world.evaluate import run_episodes
+from sim_world.policies import POLICIES
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
+    parser.add_argument("--layout", default="small")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--out", default="out", help="folder for the PNG and GIF")
+    parser.add_argument("--no-gif", action="store_true", help="skip the animated GIF")
+    args = parser.parse_args(argv)
+    from sim_world.render import render_gif, render_trajectories
+
+    config = WarehouseConfig(layout=args.layout, episode_steps=args.steps)
+    start = time.perf_counter()
+    kpis, world = run_episodes(args.policy, config, episodes=1, seed=args.seed, record=True)
+    wall = time.perf_counter() - start
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print(f"{args.policy} policy, layout {args.layout} ({world.num_robots} robots), "
+          f"{args.steps} steps of {config.physics.step_seconds:g} s, seed {args.seed}, "
+          f"simulated in {wall:.2f} s")
+    for key, value in kpis[0].items():
+        print(f"  {key:>24}: {value:9.2f}")
+    png = out / "demo_trajectories.png"
+    render_trajectories(world.layout, world.snapshots[0], png,
+                        title=f"{args.policy}: {kpis[0]['deliveries']:.0f} deliveries")
+    print(f"wrote {png}")
+    if not args.no_gif:
+        gif = out / "demo.gif"
+        frames = render_gif(world.layout, world.snapshots[0], gif, every=5)
+        print(f"wrote {gif} ({frames} frames)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

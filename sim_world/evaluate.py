@@ -1,0 +1,77 @@
+"""Evaluate a reference policy on held-out seeds and print its KPIs.
+
+    python -m sim_world.evaluate --policy greedy --layout small --episodes 20 --seed 0 --json
+
+Episodes run as one batch of worlds (seeds ``seed .. seed + episodes - 1``); the output is the
+mean and standard deviation of every KPI over the episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+import numpy as np
+
+from sim_world.config import WarehouseConfig
+from sim_world.layout import LayoutError
+from sim_world.policies import POLICIES, make_policy
+from sim_world.world import Warehouse
+
+
+def run_episodes(policy_name: str, config: WarehouseConfig, episodes: int, seed: int,
+                 record: bool = False) -> tuple[list[dict], Warehouse]:
+    """Run ``episodes`` full episodes in one batch; returns per-episode KPIs and the batch."""
+    world = Warehouse(config, num_worlds=episodes)
+    world.record_trajectory = record
+    world.reset([seed + m for m in range(episodes)])
+    policy = make_policy(policy_name, seed=seed)
+    for _ in range(config.episode_steps):
+        world.step(policy.act_world(world))
+    kpis = [world.kpis(m) for m in range(episodes)]
+    if policy_name == "auction":
+        agent_steps = episodes * config.episode_steps * world.num_robots
+        for k in kpis:
+            k["bid_bytes_per_agent_step"] = policy.bytes_sent / agent_steps
+    return kpis, world
+
+
+def summarise(kpis: list[dict]) -> dict[str, dict[str, float]]:
+    """KPI name -> {mean, std} over episodes."""
+    return {k: {"mean": float(np.mean([e[k] for e in kpis])),
+                "std": float(np.std([e[k] for e in kpis]))} for k in kpis[0]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", choices=sorted(POLICIES), default="greedy")
+    parser.add_argument("--layout", default="small", help="preset name or layout YAML path")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--steps", type=int, default=300, help="decision steps per episode")
+    parser.add_argument("--seed", type=int, default=0, help="first evaluation world seed")
+    parser.add_argument("--config", help="WarehouseConfig YAML (layout/steps flags override)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    args = parser.parse_args(argv)
+    if args.episodes < 1:
+        parser.error("--episodes must be >= 1")
+    try:
+        config = WarehouseConfig.from_yaml(args.config) if args.config else WarehouseConfig()
+        config.layout, config.episode_steps = args.layout, args.steps
+        kpis, _ = run_episodes(args.policy, config, args.episodes, args.seed)
+    except (LayoutError, ValueError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    summary = summarise(kpis)
+    result = {"policy": args.policy, "layout": args.layout, "episodes": args.episodes,
+              "seed": args.seed, "kpis": summary}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        for k, v in summary.items():
+            print(f"{k:>26}: {v['mean']:10.2f} ± {v['std']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

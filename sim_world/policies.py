@@ -1,0 +1,209 @@
+"""Reference assignment policies: the rows every learned policy is compared against.
+
+- ``random``: each idle robot picks uniformly among its valid slots and skip.
+- ``greedy``: each idle robot takes its nearest unheld task (slot order is path distance), from
+  its own observation only; decentralised, no messages, so same-step conflicts happen.
+- ``auction``: idle robots broadcast bids (their path cost to each candidate task); every robot
+  resolves the same sequential auction (lowest bid wins, winner and task leave) and so agrees on
+  the outcome without a coordinator. ``bytes_sent`` counts what the bids would need on the wire.
+- ``oracle``: centralised, full information: an optimal assignment (Hungarian algorithm) of idle
+  robots to open candidate tasks every step, minimising drive-to-pickup plus pickup-to-drop.
+
+All policies act on a :class:`~sim_world.world.Warehouse` batch and return one action per world
+and robot;
+``act(env, obs)`` adapts them to :class:`~sim_world.env.WarehouseEnv`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from sim_world.world import CARRYING, IDLE, Warehouse
+
+# A bid on the wire: task uid (uint32) + cost (float32); a bid message adds agent id (uint16)
+# and a bid count (uint8).
+BID_BYTES = 8
+BID_HEADER_BYTES = 3
+
+
+def hungarian(cost: np.ndarray) -> np.ndarray:
+    """Minimum-cost assignment of rows to distinct columns; rows <= columns.
+
+    Returns ``col[i]`` for each row. Shortest augmenting path version (Kuhn-Munkres with
+    potentials, O(n^2 m)); entries may be large but must be finite.
+    """
+    n, m = cost.shape
+    if n > m:
+        raise ValueError(f"hungarian needs rows <= columns, got {n} x {m}")
+    u = np.zeros(n + 1)
+    v = np.zeros(m + 1)
+    match = np.zeros(m + 1, dtype=np.int64)  # match[j] = row (1-based) assigned to column j
+    way = np.zeros(m + 1, dtype=np.int64)
+    for i in range(1, n + 1):
+        match[0] = i
+        j0 = 0
+        minv = np.full(m + 1, np.inf)
+        used = np.zeros(m + 1, dtype=bool)
+        while True:
+            used[j0] = True
+            i0 = match[j0]
+            cur = cost[i0 - 1] - u[i0] - v[1:]
+            free = ~used[1:]
+            better = free & (cur < minv[1:])
+            minv[1:][better] = cur[better]
+            way[1:][better] = j0
+            cand = np.where(free, minv[1:], np.inf)
+            j1 = int(np.argmin(cand)) + 1
+            delta = cand[j1 - 1]
+            u[match[used]] += delta
+            v[used] -= delta
+            minv[1:][free] -= delta
+            j0 = j1
+            if match[j0] == 0:
+                break
+        while j0:
+            j1 = way[j0]
+            match[j0] = match[j1]
+            j0 = j1
+    col = np.full(n, -1, dtype=np.int64)
+    for j in range(1, m + 1):
+        if match[j]:
+            col[match[j] - 1] = j - 1
+    return col
+
+
+class Policy:
+    """Base: ``act_world(world) -> actions (M, R)``; ``act(env, obs) -> {agent: action}``."""
+
+    name = "base"
+
+    def __init__(self, seed: int = 0):
+        self.rng = np.random.default_rng(seed)
+        self.bytes_sent = 0
+
+    def act_world(self, world: Warehouse) -> np.ndarray:
+        raise NotImplementedError
+
+    def act(self, env, obs=None) -> dict[str, int]:
+        actions = self.act_world(env.world)[0]
+        return {a: int(actions[i]) for i, a in enumerate(env.possible_agents)}
+
+
+def _open_slots(world: Warehouse) -> np.ndarray:
+    """(M, R, K) True where an idle robot may take the slot (it holds an open task)."""
+    return (world.observe_mask() > 0) & (world.phase == IDLE)[..., None]
+
+
+class RandomPolicy(Policy):
+    """Uniform over the valid slots and skip."""
+
+    name = "random"
+
+    def act_world(self, world):
+        ok = _open_slots(world)
+        allowed = np.concatenate([ok, np.ones(ok.shape[:-1] + (1,), dtype=bool)], axis=-1)
+        scores = np.where(allowed, self.rng.random(allowed.shape), -1.0)
+        return np.argmax(scores, axis=-1)
+
+
+class GreedyPolicy(Policy):
+    """Nearest unheld task: the first valid slot, from the robot's own observation only."""
+
+    name = "greedy"
+
+    def act_world(self, world):
+        return greedy_from_mask(world.observe_mask(), world.phase == IDLE)
+
+
+def greedy_from_mask(mask: np.ndarray, idle: np.ndarray) -> np.ndarray:
+    """First valid slot of each row of ``mask`` (..., K) for idle robots, else K (skip)."""
+    K = mask.shape[-1]
+    first = np.argmax(mask > 0, axis=-1)
+    return np.where(mask.any(axis=-1) & idle, first, K)
+
+
+class OraclePolicy(Policy):
+    """Centralised, full-information assignment with look-ahead (Hungarian algorithm).
+
+    Every step it solves one optimal assignment of the open candidate tasks to *all* robots:
+    an idle robot's cost is its path to the pickup; a busy robot's cost is what it has left to
+    drive (to its pickup, then its drop-off) plus the path from its drop-off to the pickup. An
+    idle robot takes its matched task; if a soon-free robot is the better match for every task it
+    could take, it waits (skip) instead of driving across the warehouse.
+    """
+
+    name = "oracle"
+
+    def act_world(self, world):
+        ok = _open_slots(world)
+        actions = np.full(ok.shape[:2], world.K, dtype=np.int64)
+        for m in range(world.num_worlds):
+            actions[m] = self._assign_world(world, m, ok[m])
+        return actions
+
+    @staticmethod
+    def _assign_world(world, m, ok):
+        R, K = world.num_robots, world.K
+        actions = np.full(R, K, dtype=np.int64)
+        idle = np.flatnonzero(ok.any(axis=1))
+        if len(idle) == 0:
+            return actions
+        cand = world.cand[m]
+        tasks = np.unique(cand[idle][ok[idle]])
+        grid, res = world.grid, world.grid.resolution
+        big = 1e6
+        cost = np.full((R, len(tasks)), big)
+        pick_targets = world.t_pickup[m, tasks]
+        for r in idle:
+            for k in np.flatnonzero(ok[r]):
+                cost[r, np.searchsorted(tasks, cand[r, k])] = world.task_dist[m, cand[r, k], r]
+        for r in np.flatnonzero(world.task_of[m] >= 0):
+            t = world.task_of[m, r]
+            drop = world.t_drop[m, t]
+            left = grid.path_distance(grid.drop_target(drop), world.pos[m, r])
+            if world.phase[m, r] != CARRYING:
+                left = world.task_dist[m, t, r] + world.pickup_to_drop[world.t_pickup[m, t], drop]
+            from_drop = grid.distance_cells[pick_targets, grid.target_cells[
+                grid.drop_target(drop)]] * res
+            cost[r] = left + from_drop
+        # Dummy columns let robots stay unmatched; an idle robot left over simply waits.
+        cost = np.concatenate([cost, np.full((R, R), big / 2)], axis=1)
+        col = hungarian(cost)
+        for r in idle:
+            c = col[r]
+            if c < len(tasks) and cost[r, c] < big:
+                actions[r] = int(np.flatnonzero(cand[r] == tasks[c])[0])
+        return actions
+
+
+class AuctionPolicy(Policy):
+    """Sequential single-item auction on broadcast path-cost bids; counts the bid bytes."""
+
+    name = "auction"
+
+    def act_world(self, world):
+        ok = _open_slots(world)
+        actions = np.full(ok.shape[:2], world.K, dtype=np.int64)
+        for m in range(world.num_worlds):
+            bidders = np.flatnonzero(ok[m].any(axis=1))
+            self.bytes_sent += int(BID_HEADER_BYTES * len(bidders) + BID_BYTES * ok[m].sum())
+            cand = world.cand[m]
+            bids = sorted((world.task_dist[m, cand[r, k], r], r, k, cand[r, k])
+                          for r in bidders for k in np.flatnonzero(ok[m, r]))
+            taken_robots, taken_tasks = set(), set()
+            for _, r, k, t in bids:
+                if r in taken_robots or t in taken_tasks:
+                    continue
+                actions[m, r] = k
+                taken_robots.add(r)
+                taken_tasks.add(t)
+        return actions
+
+
+POLICIES = {p.name: p for p in (RandomPolicy, GreedyPolicy, OraclePolicy, AuctionPolicy)}
+
+
+def make_policy(name: str, seed: int = 0) -> Policy:
+    if name not in POLICIES:
+        raise ValueError(f"unknown policy {name!r}; choose from {sorted(POLICIES)}")
+    return POLICIES[name](seed=seed)
