@@ -12,14 +12,14 @@ from setuptools import find_packages, setup
 PACKAGE = "scalecomm_ros"
 HERE = Path(__file__).resolve().parent
 
-# ROS executable name -> "module:function". One module per executable; `scalecomm` is the
-# multi-verb CLI that dispatches to the same main() functions. An executable is declared only
-# once its module exists, so a build never installs a script that cannot import.
+# ROS executable name -> "module:function"; `scalecomm` is the multi-verb CLI that dispatches to
+# the same functions. An executable is declared only once its module exists, so that a build never
+# installs a script that cannot import.
 EXECUTABLES = {
     "scalecomm": "scalecomm_ros.cli:main",
     "sim": "scalecomm_ros.sim_node:main",
     "agent": "scalecomm_ros.agent_node:main",
-    "agents": "scalecomm_ros.agents_node:main",
+    "agents": "scalecomm_ros.agent_node:main_many",
     "trainer": "scalecomm_ros.trainer_node:main",
     "launch": "scalecomm_ros.launcher:main",
     "record": "scalecomm_ros.recorder:main",

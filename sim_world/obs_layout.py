@@ -153,3 +153,15 @@ class ObservationLayout:
             "mask": flat[..., b:c].astype(np.int8),
             "scan": flat[..., c:],
         }
+
+
+def observation_layout(config, layout) -> ObservationLayout:
+    """The layout a world of this ``WarehouseConfig`` and ``WarehouseLayout`` produces.
+
+    Cheap (no physics, no planning), so nodes and policy loaders can check compatibility
+    without building a world.
+    """
+    return ObservationLayout(
+        num_candidates=config.num_candidates, scan_bins=config.lidar.bins,
+        scan_beams=config.lidar.beams, distance_scale=layout.diagonal,
+        age_scale=config.age_scale)

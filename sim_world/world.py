@@ -25,11 +25,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymunk
+import pymunk.batch as pymunk_batch
 
 from sim_world.config import WarehouseConfig
 from sim_world.layout import WarehouseLayout, load_layout
 from sim_world.lidar import Lidar
-from sim_world.obs_layout import ObservationLayout
+from sim_world.obs_layout import observation_layout
 from sim_world.planner import navigation_grid
 
 IDLE, TO_PICKUP, CARRYING = 0, 1, 2
@@ -39,6 +40,8 @@ EVENT_NAMES = ("none", "assigned", "picked", "delivered")
 OPEN, ASSIGNED, PICKED = 0, 1, 2
 
 _ROBOT, _STATIC = 1, 2
+_STATE_FIELDS = pymunk_batch.BodyFields.POSITION | pymunk_batch.BodyFields.VELOCITY
+_VELOCITY_FIELD = pymunk_batch.BodyFields.VELOCITY
 
 KPI_COUNTERS = ("deliveries", "unassigned_steps", "wait_sum", "waits", "delivery_time_sum",
                 "robot_robot", "robot_static", "conflicts", "invalid", "ignored",
@@ -87,9 +90,7 @@ class Warehouse:
         self.K = cfg.num_candidates
         self.obstacles = self.layout.obstacle_boxes()
         self.lidar = Lidar(cfg.lidar, self.obstacles, self.layout.robot_radius)
-        self.obs_layout = ObservationLayout(
-            num_candidates=self.K, scan_bins=cfg.lidar.bins, scan_beams=cfg.lidar.beams,
-            distance_scale=self.layout.diagonal, age_scale=cfg.age_scale)
+        self.obs_layout = observation_layout(cfg, self.layout)
         self.pickups = np.asarray(self.layout.pickups, dtype=np.float64)
         self.drops = np.asarray(self.layout.drop_offs, dtype=np.float64)
         n_p = self.grid.num_pickups
@@ -203,6 +204,13 @@ class Warehouse:
 
         space.on_collision(_ROBOT, _ROBOT, begin=robot_robot)
         space.on_collision(_ROBOT, _STATIC, begin=robot_static)
+        # The batch API reads and writes all bodies (the static one included) in the space's
+        # own order; record where each robot sits in it.
+        ids = pymunk_batch.Buffer()
+        pymunk_batch.get_space_bodies(space, pymunk_batch.BodyFields.BODY_ID, ids)
+        native = np.frombuffer(ids.int_buf(), dtype=np.int64).tolist()
+        self._native_rows = [native.index(b.id) for b in self.bodies[m * R:(m + 1) * R]]
+        self._native_count = len(native)
         self.spaces[m] = space
 
     # ------------------------------------------------------------------ tasks
@@ -212,7 +220,9 @@ class Warehouse:
         if unpicked.sum() >= self.config.tasks.max_open_tasks or len(free_slots) == 0:
             self.kpi["tasks_rejected"][m] += 1
             return False
-        choices = np.setdiff1d(np.arange(len(self.pickups)), self.t_pickup[m][unpicked])
+        in_use = np.zeros(len(self.pickups), dtype=bool)
+        in_use[self.t_pickup[m][unpicked]] = True
+        choices = np.flatnonzero(~in_use)  # one open job per pickup point at a time
         if len(choices) == 0:
             self.kpi["tasks_rejected"][m] += 1
             return False
@@ -352,19 +362,29 @@ class Warehouse:
         dt = ph.step_seconds / ph.substeps
         M, R = self.num_worlds, self.num_robots
         limit = ph.max_accel * dt
+        # pymunk's batch API moves all bodies of a space in one call: per-body attribute access
+        # cost ~3 us each and dominated large fleets.
+        write, read = pymunk_batch.Buffer(), pymunk_batch.Buffer()
+        state = np.empty((M, R, 4))
+        rows = self._native_rows  # same for every world: identical construction order
+        velocities = np.zeros((self._native_count, 2))
         for _ in range(ph.substeps):
             target = self.targets()
             v_des = self._desired_velocity(target)
             dv = v_des - self.vel
             norm = np.sqrt(np.einsum("mrk,mrk->mr", dv, dv))[..., None]
             cmd = self.vel + dv * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
-            for body, v in zip(self.bodies, cmd.reshape(-1, 2).tolist(), strict=False):
-                body.velocity = v
-            for space in self.spaces:
+            for m, space in enumerate(self.spaces):
+                velocities[rows] = cmd[m]
+                write.set_float_buf(velocities.ravel())
+                pymunk_batch.set_space_bodies(space, _VELOCITY_FIELD, write)
                 space.step(dt)
+                read.clear()
+                pymunk_batch.get_space_bodies(space, _STATE_FIELDS, read)
+                state[m] = np.frombuffer(read.float_buf(), dtype=np.float64).reshape(-1, 4)[rows]
             old = self.pos
-            self.pos = np.array([b.position for b in self.bodies]).reshape(M, R, 2)
-            self.vel = np.array([b.velocity for b in self.bodies]).reshape(M, R, 2)
+            self.pos = state[..., :2].copy()
+            self.vel = state[..., 2:].copy()
             step = self.pos - old
             moved = np.sqrt(np.einsum("mrk,mrk->mr", step, step))
             self.distance += moved
