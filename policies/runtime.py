@@ -1,0 +1,105 @@
+"""Running a policy file for one agent, and the in-process twin of a lockstep ROS run.
+
+:class:`PolicyRuntime` is what an agent node holds: a checked policy file
+(:func:`policies.export.load_policy`), the greedy action of its logits, the message it sends and
+how a received message (a vector, or a prototype id in token mode) becomes the vector the policy
+attends over. :func:`run_lockstep_episode` plays a whole episode in-process with exactly the
+message timing of a lockstep ROS run (agents act on step t with the peers' step t-1 messages), so
+the two can be compared KPI for KPI.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.export import DEFAULT_POLICY, PolicyFileError, load_policy
+from sim_world.config import WarehouseConfig
+from sim_world.obs_layout import ObservationLayout
+from sim_world.world import Warehouse
+
+PolicyError = PolicyFileError
+
+
+def default_policy_path() -> Path:
+    """The shipped policy file."""
+    return DEFAULT_POLICY
+
+
+class PolicyRuntime:
+    """One loaded policy; ``act`` is deterministic (argmax of the logits)."""
+
+    def __init__(self, loaded, token: bool):
+        self.loaded = loaded
+        self.module = loaded.module
+        self.path = loaded.path
+        self.token = token
+        self.codebook = loaded.codebook.numpy().astype(np.float32)
+        self.message_dim = int(loaded.metadata["message_dim"])
+        self.codebook_size = len(self.codebook)
+
+    @classmethod
+    def load(cls, path, layout: ObservationLayout, token: bool = False) -> PolicyRuntime:
+        """Load and check ``path`` against ``layout``; raises :class:`PolicyError` in one line."""
+        torch.set_num_threads(1)  # one agent, one core: several agents share the machine
+        return cls(load_policy(path, layout), token)
+
+    def receive(self, latent: np.ndarray, prototype_id: int) -> np.ndarray:
+        """The vector to attend over for a received message (codebook row in token mode)."""
+        if len(latent) == 0:
+            return self.codebook[prototype_id]
+        return latent.astype(np.float32, copy=False)
+
+    def sent_vector(self, message: np.ndarray, prototype_id: int) -> np.ndarray:
+        """What peers will reconstruct from our message: itself, or its codebook row."""
+        return self.codebook[prototype_id] if self.token else message
+
+    @torch.no_grad()
+    def act(self, obs: dict[str, np.ndarray], peer_messages: np.ndarray,
+            peer_mask: np.ndarray) -> tuple[int, np.ndarray, int]:
+        """(action, own unit message, prototype id) for one agent's observation."""
+        logits, message, proto = self.module(
+            torch.from_numpy(np.ascontiguousarray(obs["self"], dtype=np.float32)),
+            torch.from_numpy(np.ascontiguousarray(obs["tasks"], dtype=np.float32)),
+            torch.from_numpy(np.ascontiguousarray(obs["mask"], dtype=np.int8)),
+            torch.from_numpy(np.ascontiguousarray(obs["scan"], dtype=np.float32)),
+            torch.from_numpy(np.ascontiguousarray(peer_messages, dtype=np.float32)),
+            torch.from_numpy(np.ascontiguousarray(peer_mask, dtype=bool)))
+        return int(torch.argmax(logits)), message.numpy(), int(proto)
+
+
+def run_lockstep_episode(runtime: PolicyRuntime, config: WarehouseConfig,
+                         seed: int) -> dict[str, float]:
+    """One episode in-process with a lockstep ROS run's message timing; returns its KPIs."""
+    world = Warehouse(config)
+    world.reset([seed])
+    R = world.num_robots
+    sent = np.zeros((R, runtime.message_dim), dtype=np.float32)
+    for step in range(config.episode_steps):
+        obs = world.observe()
+        actions = np.full((1, R), world.K, dtype=np.int64)
+        new = np.zeros_like(sent)
+        for i in range(R):
+            peers = [j for j in range(R) if j != i]
+            mask = np.full(len(peers), step > 0)
+            agent_obs = {k: v[0, i] for k, v in obs.items()}
+            action, message, proto = runtime.act(agent_obs, sent[peers], mask)
+            actions[0, i] = action
+            new[i] = runtime.sent_vector(message, proto)
+        sent = new
+        world.step(actions)
+    return world.kpis()
+
+
+def export_untrained_policy(path, layout: ObservationLayout, seed: int = 0) -> Path:
+    """A TorchScript export of an untrained (randomly initialised) SCALE-COMM policy: what the
+    stack runs before a trained policy is shipped or named, said plainly in its metadata."""
+    from policies.agent_model import AgentConfig, AgentModel
+    from policies.export import export_policy
+
+    torch.manual_seed(seed)
+    model = AgentModel(layout, AgentConfig())
+    return export_policy(model, path, layout, command="untrained (random init)",
+                         extra={"init": "untrained", "seed": seed})

@@ -1,0 +1,398 @@
+"""``agent --id N``: one robot's SCALE-COMM agent node.
+
+Subscribes to its own ``observation`` and ``scan`` and to ``/scalecomm/latent``; runs the
+TorchScript policy (``policy_path``, the shipped default when unset) on the observation and the
+peers' messages; publishes its unit-norm message on ``/scalecomm/latent`` (continuous, or the
+prototype id only in ``token`` mode) and its ``action``.
+
+* lockstep: acts on step t only with the peers' step t-1 messages, waiting up to ``peer_wait``
+  for them, so that a ROS run is deterministic (it equals the in-process run, tested).
+* realtime: acts as soon as the observation arrives with the freshest peer messages.
+
+Peers silent for longer than ``peer_timeout`` are masked out, never zero-filled. Every input is
+validated; bad input is dropped, counted (``~/dropped``) and logged at a throttled rate. A
+missing, corrupt or mismatched policy file stops the node at start with one line and exit code
+2, and so does a second node claiming an id already in the graph. Publishing a path on
+``/scalecomm/reload_policy`` swaps the policy without a restart.
+
+The same class runs many robots in one process: ``agents --ids 0-31``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+import numpy as np
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from scalecomm_msgs.msg import Action, LatentMessage, Observation
+from sensor_msgs.msg import LaserScan
+from std_msgs.msg import String
+
+from policies.runtime import PolicyError, PolicyRuntime, default_policy_path
+from scalecomm_ros.common import (
+    LATCHED,
+    LATENT_QOS,
+    LATENT_TOPIC,
+    RELIABLE,
+    RELOAD_TOPIC,
+    SENSOR,
+    DropCounter,
+    as_numpy,
+    float_array,
+    robot_namespace,
+)
+from sim_world.config import WarehouseConfig
+from sim_world.layout import load_layout
+from sim_world.obs_layout import observation_layout
+
+PARAMETERS = {
+    "policy_path": ("", "TorchScript policy file; empty = the shipped default"),
+    "mode": ("lockstep", "lockstep (wait for the peers' t-1 messages) or realtime"),
+    "message_mode": ("continuous", "continuous (full unit vector) or token (prototype id only)"),
+    "layout": ("small", "warehouse layout the policy must match (preset or YAML path)"),
+    "peer_timeout": (5.0, "peers silent this long [s] are masked out"),
+    "peer_wait": (2.0, "lockstep: longest wait for the peers' previous-step messages [s]"),
+    "discovery_timeout": (10.0, "longest wait for the sim and peers at start [s]"),
+}
+
+
+class AgentNode(Node):
+    """One robot; see the module docstring."""
+
+    def __init__(self, agent_id: int, overrides: dict | None = None):
+        super().__init__("agent", namespace=robot_namespace(agent_id))
+        overrides = overrides or {}
+        for name, (default, description) in PARAMETERS.items():
+            self.declare_parameter(name, overrides.get(name, default),
+                                   ParameterDescriptor(description=description))
+        p = {name: self.get_parameter(name).value for name in PARAMETERS}
+        if p["mode"] not in ("lockstep", "realtime"):
+            raise PolicyError(f"mode must be lockstep or realtime, got {p['mode']!r}")
+        if p["message_mode"] not in ("continuous", "token"):
+            raise PolicyError("message_mode must be continuous or token, got "
+                              f"{p['message_mode']!r}")
+        self.params = p
+        self.agent_id = agent_id
+        layout = load_layout(p["layout"])
+        self.num_robots = layout.num_robots
+        if not 0 <= agent_id < self.num_robots:
+            raise PolicyError(f"--id {agent_id} is not a robot of layout {p['layout']!r} "
+                              f"(ids 0..{self.num_robots - 1})")
+        self.obs_layout = observation_layout(WarehouseConfig(layout=p["layout"]), layout)
+        self.policy = PolicyRuntime.load(p["policy_path"] or default_policy_path(),
+                                         self.obs_layout, token=p["message_mode"] == "token")
+        self.exit_code = 0
+        self.drops = DropCounter(self, "~/dropped")
+        self.latent_pub = self.create_publisher(LatentMessage, LATENT_TOPIC, LATENT_QOS)
+        self.status_pub = self.create_publisher(String, "~/status", LATCHED)
+        self.obs_sub = self.create_subscription(Observation, "observation", self.on_observation,
+                                                RELIABLE)
+        self.scan_sub = self.create_subscription(LaserScan, "scan", self.on_scan, SENSOR)
+        self.latent_sub = self.create_subscription(LatentMessage, LATENT_TOPIC, self.on_latent,
+                                                   LATENT_QOS)
+        self.reload_sub = self.create_subscription(String, RELOAD_TOPIC, self.on_reload, RELIABLE)
+        self.action_pub = None  # created once discovery is done: the sim waits for it
+        self.started = time.monotonic()
+        # Per peer, its recent messages by step: a fast peer may already send step t while we
+        # still wait for another peer's t-1, and lockstep needs exactly the t-1 ones.
+        self.peer_msgs: list[dict[int, np.ndarray]] = [{} for _ in range(self.num_robots)]
+        self.peer_heard = np.full(self.num_robots, -np.inf)
+        self.pending: Observation | None = None
+        self.pending_since = 0.0
+        self.last_step = -1
+        self.last_sent: tuple = (-1, b"", -1)
+        self.latencies: list[float] = []
+        self.decisions = 0
+        self.last_scan: LaserScan | None = None
+        self.discovery_timer = self.create_timer(0.05, self.discover)
+        self.wait_timer = self.create_timer(0.005, self.try_act)
+
+    # ---------------------------------------------------------------- start-up
+    def discover(self) -> None:
+        """Refuse a duplicate id; go live (create the action publisher) once the sim and the
+        peers' message links are matched, or after ``discovery_timeout``."""
+        topic = f"/{robot_namespace(self.agent_id)}/action"
+        waited = time.monotonic() - self.started
+        if waited < 0.5:
+            return  # let discovery of other participants settle first
+        if self.action_pub is None and self.count_publishers(topic) > 0:
+            self.get_logger().error(f"another node already publishes {topic}: id "
+                                    f"{self.agent_id} is taken; refusing to start")
+            self.exit_code = 2
+            self.discovery_timer.cancel()
+            raise SystemExit(2)
+        sim_seen = self.obs_sub.get_publisher_count() > 0
+        peers_seen = self.latent_pub.get_subscription_count() >= self.num_robots - 1
+        if (sim_seen and peers_seen) or waited > self.params["discovery_timeout"]:
+            self.action_pub = self.create_publisher(Action, "action", RELIABLE)
+            self.discovery_timer.cancel()
+            self.get_logger().info(f"amr_{self.agent_id} live (policy {self.policy.path}, "
+                                   f"{self.params['mode']}, {self.params['message_mode']})")
+            self.publish_status()
+
+    # ---------------------------------------------------------------- inputs
+    def on_scan(self, msg: LaserScan) -> None:
+        ranges = as_numpy(msg.ranges)
+        if len(ranges) != self.obs_layout.scan_beams:
+            self.drops.drop("scan_size", f"{len(ranges)} beams, expected "
+                                         f"{self.obs_layout.scan_beams}")
+        elif np.isnan(ranges).any():
+            self.drops.drop("scan_nan")
+        else:
+            self.last_scan = msg
+
+    def on_latent(self, msg: LatentMessage) -> None:
+        sender = int(msg.agent_id)
+        if sender == self.agent_id:
+            # Our own broadcast comes back to us; anything else claiming our id is forged.
+            if (int(msg.step), bytes(msg.latent), int(msg.prototype_id)) != self.last_sent:
+                self.drops.drop("own_agent_id", f"a message claims to be amr_{sender}")
+            return
+        reason = self._latent_problem(msg, sender)
+        if reason:
+            self.drops.drop(*reason)
+            return
+        vec = self.policy.receive(as_numpy(msg.latent), int(msg.prototype_id))
+        history = self.peer_msgs[sender]
+        history[int(msg.step)] = vec
+        for old in [k for k in history if k < msg.step - 2]:
+            del history[old]
+        self.peer_heard[sender] = time.monotonic()
+        self.try_act()
+
+    def _latent_problem(self, msg: LatentMessage, sender: int):
+        if not 0 <= sender < self.num_robots:
+            return ("unknown_agent", f"agent_id {sender} not in 0..{self.num_robots - 1}")
+        latent = as_numpy(msg.latent)
+        now_step = self.pending.step if self.pending is not None else self.last_step
+        # Lockstep peers are exactly one step behind or level; realtime ones may lag a few.
+        window = 1 if self.params["mode"] == "lockstep" else 10
+        if now_step >= 0 and msg.step + window < now_step:
+            return ("stale_step", f"from amr_{sender}: step {msg.step}, now {now_step}")
+        if now_step >= 0 and msg.step > now_step + window:
+            return ("future_step", f"from amr_{sender}: step {msg.step}, now {now_step}")
+        if len(latent) == 0:
+            if not 0 <= msg.prototype_id < self.policy.codebook_size:
+                return ("bad_prototype_id", f"{msg.prototype_id} not in codebook of "
+                                            f"{self.policy.codebook_size}")
+            return None
+        if len(latent) != self.policy.message_dim:
+            return ("latent_size", f"{len(latent)} != {self.policy.message_dim}")
+        if not np.isfinite(latent).all():
+            return ("latent_nan_inf", f"from amr_{sender}")
+        if abs(float(np.linalg.norm(latent)) - 1.0) > 1e-3:
+            return ("latent_not_unit", f"norm {np.linalg.norm(latent):.4f} from amr_{sender}")
+        return None
+
+    def on_observation(self, msg: Observation) -> None:
+        reason = self._observation_problem(msg)
+        if reason:
+            self.drops.drop(*reason)
+            return
+        if msg.step <= self.last_step:  # a new episode started: forget the old messages
+            for history in self.peer_msgs:
+                history.clear()
+        self.pending = msg
+        self.pending_since = time.monotonic()
+        self.try_act()
+
+    def _observation_problem(self, msg: Observation):
+        lay = self.obs_layout
+        if msg.agent_id != self.agent_id:
+            return ("wrong_agent_id", f"observation for {msg.agent_id}")
+        if msg.layout_version != lay.version:
+            return ("layout_version", f"{msg.layout_version!r} != {lay.version!r}")
+        sizes = (len(msg.self_features), len(msg.tasks), len(msg.mask), len(msg.scan_bins))
+        want = (lay.n_self, lay.num_candidates * lay.n_task, lay.num_candidates, lay.scan_bins)
+        if sizes != want or msg.num_candidates != lay.num_candidates:
+            return ("observation_size", f"sizes {sizes}, expected {want}")
+        for field in (msg.self_features, msg.tasks, msg.scan_bins):
+            if not np.isfinite(as_numpy(field)).all():
+                return ("observation_nan_inf", f"step {msg.step}")
+        return None
+
+    def on_reload(self, msg: String) -> None:
+        try:
+            new = PolicyRuntime.load(msg.data, self.obs_layout,
+                                     token=self.params["message_mode"] == "token")
+        except PolicyError as err:
+            self.get_logger().error(f"reload refused, keeping {self.policy.path}: {err}")
+            self.drops.drop("bad_reload", str(err))
+            return
+        self.policy = new
+        for history in self.peer_msgs:
+            history.clear()
+        self.get_logger().info(f"reloaded policy {new.path}")
+        self.publish_status()
+
+    # ---------------------------------------------------------------- deciding
+    def peers_ready(self, step: int) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mask, vectors) of the peers' messages to use for ``step``; None while waiting."""
+        now = time.monotonic()
+        peers = np.arange(self.num_robots) != self.agent_id
+        fresh = now - self.peer_heard < self.params["peer_timeout"]
+        vectors = np.zeros((self.num_robots, self.policy.message_dim), dtype=np.float32)
+        if self.params["mode"] == "realtime":
+            have = peers & fresh & np.array([bool(h) for h in self.peer_msgs])
+            for j in np.flatnonzero(have):
+                vectors[j] = self.peer_msgs[j][max(self.peer_msgs[j])]
+            return have, vectors
+        have = peers & np.array([step - 1 in h for h in self.peer_msgs])
+        for j in np.flatnonzero(have):
+            vectors[j] = self.peer_msgs[j][step - 1]
+        if step == 0:
+            return have, vectors  # nobody has spoken yet this episode
+        # Wait for every peer not known to be gone (never heard counts as alive at start-up).
+        alive = peers & (fresh | (now - self.started < self.params["peer_timeout"]))
+        if (have | ~alive).all() or now - self.pending_since > self.params["peer_wait"]:
+            return have, vectors
+        return None
+
+    def try_act(self) -> None:
+        msg = self.pending
+        if msg is None or self.action_pub is None:
+            return
+        ready = self.peers_ready(msg.step)
+        if ready is None:
+            return
+        mask, vectors = ready
+        self.pending = None
+        lay = self.obs_layout
+        obs = {
+            "self": as_numpy(msg.self_features),
+            "tasks": as_numpy(msg.tasks).reshape(lay.num_candidates, lay.n_task),
+            "mask": as_numpy(msg.mask, np.int8),
+            "scan": as_numpy(msg.scan_bins),
+        }
+        peers = [j for j in range(self.num_robots) if j != self.agent_id]
+        action, message, proto = self.policy.act(obs, vectors[peers], mask[peers])
+        out = LatentMessage()
+        out.header.stamp = msg.header.stamp
+        out.agent_id = self.agent_id
+        out.step = msg.step
+        out.prototype_id = int(proto)
+        if self.params["message_mode"] == "continuous":
+            out.latent = float_array(message)
+        self.last_sent = (int(out.step), bytes(out.latent), int(out.prototype_id))
+        self.latent_pub.publish(out)
+        act = Action()
+        act.header.stamp = msg.header.stamp
+        act.agent_id = self.agent_id
+        act.step = msg.step
+        act.choice = int(action)
+        self.action_pub.publish(act)
+        self.last_step = msg.step
+        self.decisions += 1
+        self.latencies.append(time.monotonic() - self.pending_since)
+        if self.decisions % 50 == 0:
+            self.publish_status()
+
+    def publish_status(self) -> None:
+        lat = np.asarray(self.latencies[-1000:]) * 1e3
+        status = {"agent_id": self.agent_id, "live": self.action_pub is not None,
+                  "decisions": self.decisions,
+                  "policy": str(self.policy.path), "dropped": self.drops.counts,
+                  "latency_ms_median": float(np.median(lat)) if len(lat) else None,
+                  "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None}
+        self.status_pub.publish(String(data=json.dumps(status)))
+
+
+def parse_ids(text: str) -> list[int]:
+    """'0-3,7' -> [0, 1, 2, 3, 7]."""
+    ids: list[int] = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        ids.extend(range(int(lo), int(hi or lo) + 1))
+    return ids
+
+
+def build_arg_parser(prog: str | None = None, many: bool = False) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog=prog, description="One robot: observation + peers' latent messages -> policy -> "
+                               "action." if not many else "Many robots in one process.")
+    if many:
+        parser.add_argument("--ids", required=True, metavar="LIST",
+                            help="robot ids, e.g. 0-31 or 0,2,5")
+    else:
+        parser.add_argument("--id", dest="agent_id", type=int, required=True, metavar="N",
+                            help="robot id; the node runs in namespace /amr_<N>")
+    parser.add_argument("--policy", metavar="PATH", default=None,
+                        help="TorchScript policy file (default: the shipped policy)")
+    parser.add_argument("--mode", choices=("lockstep", "realtime"), default=None,
+                        help="lockstep: act on step t with the peers' step t-1 messages; "
+                             "realtime: act on arrival")
+    parser.add_argument("--token", action="store_true",
+                        help="send the codebook prototype id only (empty latent)")
+    parser.add_argument("--layout", default=None, help="layout the policy must match")
+    return parser
+
+
+def _overrides(args) -> dict:
+    out = {}
+    if args.policy:
+        out["policy_path"] = args.policy
+    if args.mode:
+        out["mode"] = args.mode
+    if args.token:
+        out["message_mode"] = "token"
+    if args.layout:
+        out["layout"] = args.layout
+    return out
+
+
+def run_agents(ids: list[int], overrides: dict, ros_args: list[str]) -> int:
+    """Build one AgentNode per id and spin them together; exit code 2 on a start-up error."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+
+    rclpy.init(args=ros_args)
+    nodes = []
+    code = 0
+    try:
+        nodes = [AgentNode(i, overrides) for i in ids]
+        executor = SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
+        executor.spin()
+    except PolicyError as err:
+        print(f"error: {err}", file=sys.stderr)
+        code = 2
+    except SystemExit as err:
+        code = int(err.code or 0)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return code
+
+
+def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_arg_parser(prog).parse_args(remove_ros_args(args=argv))
+    return run_agents([args.agent_id], _overrides(args), ["agent", *argv])
+
+
+def main_many(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_arg_parser(prog, many=True).parse_args(remove_ros_args(args=argv))
+    try:
+        ids = parse_ids(args.ids)
+    except ValueError:
+        print(f"error: --ids {args.ids!r} is not a list like 0-31 or 0,2,5", file=sys.stderr)
+        return 2
+    return run_agents(ids, _overrides(args), ["agents", *argv])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

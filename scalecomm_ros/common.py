@@ -1,0 +1,112 @@
+"""What every node shares: topic names, QoS choices, array conversion and the drop counter.
+
+Topic names are relative (``scan``, not ``/amr_3/scan``) so one node class runs in any robot
+namespace; the sim, which serves every robot, prefixes ``amr_<id>/`` itself.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+
+import numpy as np
+from rclpy.qos import (
+    DurabilityPolicy,
+    HistoryPolicy,
+    QoSProfile,
+    ReliabilityPolicy,
+    qos_profile_sensor_data,
+)
+from std_msgs.msg import String
+
+LATENT_TOPIC = "/scalecomm/latent"
+KPI_TOPIC = "/sim/kpi"
+RELOAD_TOPIC = "/scalecomm/reload_policy"
+
+
+def robot_namespace(agent_id: int) -> str:
+    return f"amr_{agent_id}"
+
+
+# Commands and observations must not be lost: reliable, a short queue.
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST)
+# Latent messages: reliable, small depth (a stale message is worth little).
+LATENT_QOS = QoSProfile(depth=32, reliability=ReliabilityPolicy.RELIABLE,
+                        history=HistoryPolicy.KEEP_LAST)
+# Latched state (KPIs, status): a late subscriber still gets the latest value.
+LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                     durability=DurabilityPolicy.TRANSIENT_LOCAL,
+                     history=HistoryPolicy.KEEP_LAST)
+SENSOR = qos_profile_sensor_data
+
+
+def float_array(values: np.ndarray) -> array.array:
+    """numpy -> array('f'), the fast way to fill a float32[] message field."""
+    out = array.array("f")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
+    return out
+
+
+def int8_array(values: np.ndarray) -> array.array:
+    out = array.array("b")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.int8).tobytes())
+    return out
+
+
+def as_numpy(field, dtype=np.float32) -> np.ndarray:
+    """A message's sequence field as a numpy array (no copy when it is an array.array)."""
+    if isinstance(field, array.array):
+        return np.frombuffer(field, dtype=dtype) if len(field) else np.zeros(0, dtype=dtype)
+    return np.asarray(field, dtype=dtype)
+
+
+class DropCounter:
+    """Counts dropped inputs by reason, logs at a throttled rate, publishes the tally latched.
+
+    The tally goes out as JSON on ``<node>/dropped`` (std_msgs/String, transient local) so that
+    tools and tests can read it without a service call.
+    """
+
+    def __init__(self, node, topic: str = "~/dropped", throttle_s: float = 2.0):
+        self.node = node
+        self.counts: dict[str, int] = {}
+        self.throttle_s = throttle_s
+        self.publisher = node.create_publisher(String, topic, LATCHED)
+        self.publish()
+
+    def drop(self, reason: str, detail: str = "") -> None:
+        self.counts[reason] = self.counts.get(reason, 0) + 1
+        self.node.get_logger().warning(
+            f"dropped input ({reason}){': ' + detail if detail else ''}; "
+            f"totals {self.counts}", throttle_duration_sec=self.throttle_s)
+        self.publish()
+
+    @property
+    def total(self) -> int:
+        return sum(self.counts.values())
+
+    def publish(self) -> None:
+        self.publisher.publish(String(data=json.dumps(self.counts, sort_keys=True)))
+
+
+def spin_node(node_factory, args=None) -> int:
+    """The ros2/demos main(): init, build, spin, shut down cleanly on Ctrl-C or shutdown."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = node_factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            code = getattr(node, "exit_code", 0)
+            node.destroy_node()
+        else:
+            code = 2
+        rclpy.try_shutdown()
+    return code

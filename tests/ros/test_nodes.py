@@ -1,0 +1,241 @@
+"""The sim and agent nodes: determinism across the ROS boundary, bad input, start-up refusals,
+policy reload, the launcher's teardown and the bandwidth of token mode."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+from tests.ros import bad_inputs
+from tests.ros.conftest import PYTHON, REPO
+
+pytestmark = pytest.mark.ros
+
+CLI = [PYTHON, "-m", "scalecomm_ros.cli"]
+
+
+@pytest.fixture(scope="module")
+def untrained_policy(tmp_path_factory) -> Path:
+    from policies.runtime import export_untrained_policy
+    from sim_world import Warehouse, WarehouseConfig
+
+    path = tmp_path_factory.mktemp("policy") / "untrained.pt"
+    return export_untrained_policy(path, Warehouse(WarehouseConfig()).obs_layout)
+
+
+def _launch(ros_env, tmp_path, policy, *extra, steps=30):
+    out = tmp_path / "kpi.json"
+    run = subprocess.run([*CLI, "launch", "warehouse", "--agents", "3", "--steps", str(steps),
+                          "--seed", "4", "--policy", str(policy), "--log-dir", str(tmp_path),
+                          "--record", str(tmp_path / "run.mcap"), "--json", str(out),
+                          "--no-progress", "--headless", *extra],
+                         env=ros_env, cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert run.returncode == 0, run.stdout + run.stderr
+    return json.loads(out.read_text()), run.stdout
+
+
+def _in_process(policy, steps, token=False):
+    from policies.runtime import PolicyRuntime, run_lockstep_episode
+    from sim_world import Warehouse, WarehouseConfig
+
+    config = WarehouseConfig(episode_steps=steps)
+    runtime = PolicyRuntime.load(policy, Warehouse(config).obs_layout, token=token)
+    return run_lockstep_episode(runtime, config, seed=4)
+
+
+KPI_KEYS = ("deliveries", "unassigned_pct", "mean_wait_steps", "mean_delivery_steps",
+            "collisions", "conflicts")
+
+
+def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_policy):
+    ros, stdout = _launch(ros_env, tmp_path, untrained_policy)
+    ref = _in_process(untrained_policy, 30)
+    for key in KPI_KEYS:
+        assert ros[key] == pytest.approx(ref[key], abs=1e-4), key
+    assert ros["distance_m"] == pytest.approx(ref["distance_m"], rel=1e-5)
+    assert ros["missed_actions"] == 0
+    assert "| /scalecomm/latent |" in stdout and "raw LaserScan" in stdout
+
+
+def test_token_mode_many_agents_per_process(ros_env, tmp_path, untrained_policy):
+    from scalecomm_ros.bandwidth import message_budget
+
+    ros, _ = _launch(ros_env, tmp_path, untrained_policy, "--token", "--agents-per-process", "3",
+                     steps=20)
+    ref = _in_process(untrained_policy, 20, token=True)
+    for key in KPI_KEYS:
+        assert ros[key] == pytest.approx(ref[key], abs=1e-4), key
+    budget = message_budget(tmp_path / "run.mcap")
+    assert budget["scan_over_token"] >= 30  # the bandwidth goal of token mode
+
+
+def _latched_json(ros_env, topic: str) -> dict:
+    """Read a latched std_msgs/String JSON topic from a separate process."""
+    code = (
+        "import json, rclpy, sys\n"
+        "from std_msgs.msg import String\n"
+        "from scalecomm_ros.common import LATCHED\n"
+        "rclpy.init(); n = rclpy.create_node('probe'); got = []\n"
+        f"n.create_subscription(String, {topic!r}, lambda m: got.append(m.data), LATCHED)\n"
+        "import time; t = time.monotonic()\n"
+        "while not got and time.monotonic() - t < 10: rclpy.spin_once(n, timeout_sec=0.1)\n"
+        "print(got[-1] if got else '{}')\n")
+    out = subprocess.run([PYTHON, "-c", code], env=ros_env, cwd=REPO, capture_output=True,
+                         text=True, timeout=60)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _wait_live(ros_env, agent_id: int, timeout: float = 60) -> bool:
+    """True once the agent's latched status says it is live (it then owns its action topic)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if _latched_json(ros_env, f"/amr_{agent_id}/agent/status").get("live"):
+            return True
+        time.sleep(0.3)
+    return False
+
+
+def test_bad_input_is_dropped_counted_and_survived(procs, ros_env, untrained_policy, tmp_path):
+    sim = procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+                "-p", "episode_steps:=100000", "-p", "episodes:=1")
+    agent = procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy,
+                  "--ros-args", "-p", "discovery_timeout:=2.0")
+    assert _wait_live(ros_env, 0)  # before anyone else publishes on its action topic
+    bad = procs(PYTHON, Path(bad_inputs.__file__))
+    line = bad.wait_for_line(lambda line: line.startswith("done"), 90)
+    step = int(line.split()[1])
+    assert bad.wait(20) == 0
+    time.sleep(1.0)
+    agent_counts = _latched_json(ros_env, "/amr_0/agent/dropped")
+    sim_counts = _latched_json(ros_env, "/sim/dropped")
+    want_agent = Counter(r for r, _ in bad_inputs.latents(step) + bad_inputs.observations(step))
+    want_sim = Counter(r for r, _ in bad_inputs.actions(step))
+    for reason, n in want_agent.items():
+        assert agent_counts.get(reason, 0) >= n, (reason, json.dumps(agent_counts))
+    for reason, n in want_sim.items():
+        assert sim_counts.get(reason, 0) >= n, (reason, sim_counts)
+    # Both still run, and the agent still decides.
+    assert sim.popen.poll() is None and agent.popen.poll() is None
+    before = _latched_json(ros_env, "/amr_0/agent/status").get("decisions", 0)
+    time.sleep(3.0)
+    after = _latched_json(ros_env, "/amr_0/agent/status").get("decisions", 0)
+    assert after > before
+
+
+def test_policy_reload_without_restart(procs, ros_env, untrained_policy, tmp_path):
+    from policies.runtime import export_untrained_policy
+    from sim_world import Warehouse, WarehouseConfig
+
+    other = export_untrained_policy(tmp_path / "other.pt", Warehouse(WarehouseConfig()).obs_layout,
+                                    seed=1)
+    procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+          "-p", "episode_steps:=100000")
+    agent = procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy,
+                  "--ros-args", "-p", "discovery_timeout:=2.0")
+    assert _wait_live(ros_env, 0)
+    for path in (str(tmp_path / "missing.pt"), str(other)):
+        subprocess.run([PYTHON, "-c", (
+            "import rclpy, time\nfrom std_msgs.msg import String\n"
+            "from scalecomm_ros.common import RELIABLE, RELOAD_TOPIC\n"
+            "rclpy.init(); n = rclpy.create_node('reloader')\n"
+            "p = n.create_publisher(String, RELOAD_TOPIC, RELIABLE)\n"
+            "while p.get_subscription_count() == 0: rclpy.spin_once(n, timeout_sec=0.1)\n"
+            f"p.publish(String(data={path!r})); time.sleep(0.5)\n")],
+            env=ros_env, cwd=REPO, check=True, timeout=60)
+    deadline = time.monotonic() + 20
+    status = {}
+    while time.monotonic() < deadline:
+        status = _latched_json(ros_env, "/amr_0/agent/status")
+        if status.get("policy") == str(other):
+            break
+        time.sleep(0.5)
+    assert status.get("policy") == str(other), status
+    assert status["dropped"].get("bad_reload") == 1
+    assert agent.popen.poll() is None
+
+
+@pytest.mark.parametrize("problem", ["missing", "corrupt", "other_layout"])
+def test_bad_policy_file_stops_the_agent_with_exit_2(ros_env, tmp_path, problem):
+    path = tmp_path / "policy.pt"
+    if problem == "corrupt":
+        path.write_bytes(os.urandom(2000))
+    elif problem == "other_layout":
+        from policies.runtime import export_untrained_policy
+        from sim_world import Warehouse, WarehouseConfig
+
+        export_untrained_policy(path, Warehouse(WarehouseConfig(num_candidates=5)).obs_layout)
+    run = subprocess.run([*CLI, "agent", "--id", "0", "--policy", str(path)], env=ros_env,
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2, run.stdout + run.stderr
+    lines = [ln for ln in run.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1, run.stderr
+    assert {"missing": "no such policy file", "corrupt": "not a readable",
+            "other_layout": "num_candidates"}[problem] in lines[0]
+
+
+def test_second_node_with_the_same_id_refuses_to_start(procs, ros_env, untrained_policy):
+    first = procs(*CLI, "agent", "--id", "1", "--policy", untrained_policy,
+                  "--ros-args", "-p", "discovery_timeout:=1.0")
+    assert _wait_live(ros_env, 1)
+    assert first.popen.poll() is None
+    second = subprocess.run([*CLI, "agent", "--id", "1", "--policy", str(untrained_policy)],
+                            env=ros_env, cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert second.returncode == 2
+    assert "already publishes /amr_1/action" in second.stderr + second.stdout
+
+
+def _children(pid: int) -> set[int]:
+    kids = set()
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
+                kids.add(int(entry.name))
+    return kids
+
+
+def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_policy):
+    proc = subprocess.Popen([*CLI, "launch", "warehouse", "--agents", "3", "--steps", "100000",
+                             "--policy", str(untrained_policy), "--log-dir", str(tmp_path),
+                             "--no-progress"], env=ros_env, cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        kids = set()
+        while time.monotonic() < deadline and len(kids) < 5:  # recorder, 3 agents, sim
+            time.sleep(0.5)
+            kids = _children(proc.pid)
+        assert len(kids) == 5, kids
+        time.sleep(5)
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 130, out
+        time.sleep(0.5)
+        alive = [k for k in kids if Path(f"/proc/{k}").exists()
+                 and "zombie" not in Path(f"/proc/{k}/status").read_text()]
+        assert not alive, alive
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        for k in _children(proc.pid):
+            os.kill(k, signal.SIGKILL)
+
+
+def test_cli_lists_the_node_verbs():
+    out = subprocess.run([*CLI, "--help"], capture_output=True, text=True, cwd=REPO)
+    for verb in ("sim", "agent", "agents", "launch", "bandwidth", "record", "topic"):
+        assert verb in out.stdout
+    bad = subprocess.run([*CLI, "bandwidth", "/nonexistent.mcap"], capture_output=True,
+                         text=True, cwd=REPO)
+    assert bad.returncode == 2 and bad.stderr.startswith("error:")
