@@ -33,7 +33,9 @@ $(MSG_STAMP): $(STAMP) $(MSG_FILES) tools/build_msgs.sh
 	@touch $@
 
 demo: setup
-	$(PY) -m sim_world.demo
+	@mkdir -p out
+	$(PY) -m scalecomm_ros.cli launch warehouse --agents 3 --mode lockstep --steps 300 \
+		--record out/demo.mcap --trajectory-png out/demo_trajectories.png --headless
 
 test: setup
 	$(PY) -m ruff check .

@@ -22,6 +22,7 @@ EXECUTABLES = {
     "agents": "scalecomm_ros.agent_node:main_many",
     "trainer": "scalecomm_ros.trainer_node:main",
     "launch": "scalecomm_ros.launcher:main",
+    "bandwidth": "scalecomm_ros.bandwidth:main",
     "record": "scalecomm_ros.recorder:main",
     "topic": "scalecomm_ros.topic_tools:main",
 }

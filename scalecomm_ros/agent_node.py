@@ -24,6 +24,7 @@ import argparse
 import json
 import sys
 import time
+from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
@@ -105,7 +106,7 @@ class AgentNode(Node):
         self.pending: Observation | None = None
         self.pending_since = 0.0
         self.last_step = -1
-        self.last_sent: tuple = (-1, b"", -1)
+        self.recent_sent: deque = deque(maxlen=8)  # our own broadcasts echo back a bit later
         self.latencies: list[float] = []
         self.decisions = 0
         self.last_scan: LaserScan | None = None
@@ -150,7 +151,7 @@ class AgentNode(Node):
         sender = int(msg.agent_id)
         if sender == self.agent_id:
             # Our own broadcast comes back to us; anything else claiming our id is forged.
-            if (int(msg.step), bytes(msg.latent), int(msg.prototype_id)) != self.last_sent:
+            if (int(msg.step), bytes(msg.latent), int(msg.prototype_id)) not in self.recent_sent:
                 self.drops.drop("own_agent_id", f"a message claims to be amr_{sender}")
             return
         reason = self._latent_problem(msg, sender)
@@ -278,7 +279,7 @@ class AgentNode(Node):
         out.prototype_id = int(proto)
         if self.params["message_mode"] == "continuous":
             out.latent = float_array(message)
-        self.last_sent = (int(out.step), bytes(out.latent), int(out.prototype_id))
+        self.recent_sent.append((int(out.step), bytes(out.latent), int(out.prototype_id)))
         self.latent_pub.publish(out)
         act = Action()
         act.header.stamp = msg.header.stamp

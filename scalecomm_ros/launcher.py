@@ -171,6 +171,25 @@ class _Progress:
         rclpy.try_shutdown(context=self.context)
 
 
+def _default_or_untrained_policy(layout: str, log_dir: Path) -> Path:
+    """The shipped policy; until one exists, an untrained export (and the run says so)."""
+    from policies.runtime import default_policy_path, export_untrained_policy
+    from sim_world.config import WarehouseConfig
+    from sim_world.layout import load_layout
+    from sim_world.obs_layout import observation_layout
+
+    path = default_policy_path()
+    if path.is_file():
+        print(f"launch: policy {path} (the shipped default)")
+        return path
+    path = log_dir / "untrained_policy.pt"
+    export_untrained_policy(path, observation_layout(WarehouseConfig(layout=layout),
+                                                     load_layout(layout)))
+    print(f"launch: NO trained policy is shipped yet: running an UNTRAINED TorchScript export "
+          f"({path})")
+    return path
+
+
 def run(args) -> int:
     domain_id, hold = (args.domain_id, None) if args.domain_id is not None else reserve_domain_id()
     os.environ.update(ros_environment(domain_id))  # the launcher's own node joins the run
@@ -180,6 +199,8 @@ def run(args) -> int:
     group = ProcessGroup(ros_environment(domain_id), log_dir)
     print(f"launch: {args.agents} agents, {args.mode}, {args.steps} steps x {args.episodes}, "
           f"ROS_DOMAIN_ID={domain_id} (localhost only), logs in {log_dir}", flush=True)
+    if not args.policy:
+        args.policy = str(_default_or_untrained_policy(args.layout, log_dir))
     progress = _Progress(domain_id, args.steps * args.episodes, not args.no_progress)
     interrupted = False
     recorder = group.start("recorder", ["record", "-o", record, "--discovery-period", "0.2",
