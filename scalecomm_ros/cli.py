@@ -1,0 +1,60 @@
+"""``scalecomm``: one command for the verbs that ``ros2 run`` / ``ros2 topic`` would give.
+
+Each verb lives in its own module with a ``main(argv=None, prog=None)`` that owns its argument
+parser, so that ``scalecomm record ...`` here and ``ros2 run scalecomm_ros record ...`` in a ROS 2
+workspace run the same code. This module only dispatches: it imports a verb's module when that verb
+is called, so ``scalecomm --help`` starts no ROS and loads nothing heavy.
+
+A verb appears here once its module exists; there are no placeholder verbs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+# verb -> ("module" or "module:function" taking (argv, prog), one-line help)
+VERBS: dict[str, tuple[str, str]] = {
+    "sim": ("scalecomm_ros.sim_node", "the warehouse simulator node (lockstep or realtime)"),
+    "agent": ("scalecomm_ros.agent_node", "one robot's agent node: agent --id N"),
+    "agents": ("scalecomm_ros.agent_node:main_many", "many agent nodes in one process: --ids 0-31"),
+    "launch": ("scalecomm_ros.launcher", "run sim + agents + recorder headless (like ros2 launch)"),
+    "bandwidth": ("scalecomm_ros.bandwidth",
+                  "bytes per topic of a recording; latent (continuous/token) vs raw scans"),
+    "record": (
+        "scalecomm_ros.recorder",
+        "record topics to an MCAP file in the rosbag2 layout (like ros2 bag record)",
+    ),
+    "topic": (
+        "scalecomm_ros.topic_tools",
+        "list topics, measure their rate and bandwidth (like ros2 topic list/hz/bw)",
+    ),
+}
+
+
+def build_arg_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="scalecomm",
+        description="SCALE-COMM ROS 2 tools. 'scalecomm VERB --help' describes a verb.",
+    )
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+    for verb, (_module, help_text) in VERBS.items():
+        # The verb's own parser (in its module) handles everything after the verb, --help included.
+        verbs.add_parser(verb, help=help_text, add_help=False)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``scalecomm`` executable; returns the verb's exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args, rest = build_arg_parser().parse_known_args(argv)
+    target, _help = VERBS[args.verb]
+    module_name, _, function = target.partition(":")
+    verb_main = getattr(importlib.import_module(module_name), function or "main")
+    return verb_main(rest, prog=f"scalecomm {args.verb}") or 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

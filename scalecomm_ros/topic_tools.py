@@ -1,0 +1,388 @@
+"""``topic list | hz | bw``, with the figures computed as ``ros2 topic`` computes them.
+
+ros2cli is not on PyPI; this is the part of it that the project needs, on plain rclpy.
+
+The figures follow ros2cli's ``ros2topic/verb/hz.py`` and ``bw.py`` (Jazzy):
+
+* **hz**: receive times on the node's clock (``--wall-time``: system clock); the gaps between
+  consecutive messages, last ``window`` (10000) of them; rate = 1 / mean gap, with min, max and the
+  population standard deviation of the gaps.
+* **bw**: ``len()`` of the serialized message (CDR payload, no transport overhead) from a
+  ``raw=True`` subscription; the last ``window`` (100) messages; rate = sum of their sizes /
+  (now - receive time of the oldest in the window); B, KB, MB with divisor 1000.
+
+Both subscribe with ``qos_profile_sensor_data`` (best effort, so they match reliable and
+best-effort publishers alike). :class:`HzWindow` and :class:`BwWindow` hold the arithmetic and need
+no ROS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import qos_profile_sensor_data
+from rclpy.utilities import remove_ros_args
+
+from scalecomm_ros.mcap_io import message_class
+
+HZ_WINDOW = 10000
+BW_WINDOW = 100
+REPORT_PERIOD_S = 1.0
+
+
+@dataclass(frozen=True)
+class HzStats:
+    rate_hz: float
+    """1 / mean gap between receptions [1/s]."""
+    min_s: float
+    """Smallest gap [s]."""
+    max_s: float
+    """Largest gap [s]."""
+    std_dev_s: float
+    """Population standard deviation of the gaps [s]."""
+    window: int
+    """Number of gaps the figures are computed over."""
+
+    def format(self) -> str:
+        """The text ``ros2 topic hz`` prints."""
+        return (
+            f"average rate: {self.rate_hz:.3f}\n\tmin: {self.min_s:.3f}s max: {self.max_s:.3f}s "
+            f"std dev: {self.std_dev_s:.5f}s window: {self.window}"
+        )
+
+
+class HzWindow:
+    """Message rate from receive times, as ``ros2 topic hz``'s ROSTopicHz computes it.
+
+    Args:
+        window_size: gaps kept (the oldest is dropped beyond this).
+    """
+
+    def __init__(self, window_size: int = HZ_WINDOW):
+        self.window_size = window_size
+        self._gaps: deque[int] = deque(maxlen=window_size)
+        self._first_ns = -1
+        self._last_ns = 0
+        self.messages = 0
+        """Messages received since the last reset."""
+
+    def add(self, t_ns: int) -> None:
+        """Record a reception at ``t_ns`` [ns]; a clock at 0 or running backwards resets."""
+        if t_ns == 0:  # a ROS clock that has not received /clock yet
+            self._gaps.clear()
+            return
+        if self._first_ns < 0 or self._first_ns > t_ns:
+            self._first_ns = t_ns
+            self._gaps.clear()
+            self.messages = 0
+        else:
+            self._gaps.append(t_ns - self._last_ns)
+        self._last_ns = t_ns
+        self.messages += 1
+
+    def stats(self) -> HzStats | None:
+        """The current figures; None before two messages."""
+        if not self._gaps:
+            return None
+        n = len(self._gaps)
+        mean = sum(self._gaps) / n
+        std_dev = math.sqrt(sum((g - mean) ** 2 for g in self._gaps) / n)
+        return HzStats(
+            rate_hz=1e9 / mean if mean > 0 else 0.0,
+            min_s=min(self._gaps) * 1e-9,
+            max_s=max(self._gaps) * 1e-9,
+            std_dev_s=std_dev * 1e-9,
+            window=n,
+        )
+
+
+@dataclass(frozen=True)
+class BwStats:
+    bytes_per_s: float
+    """Sum of the window's message sizes / time since its oldest message arrived [B/s]."""
+    messages: int
+    """Messages in the window."""
+    mean_bytes: float
+    """Mean serialized size [B]."""
+    min_bytes: int
+    """Smallest serialized size [B]."""
+    max_bytes: int
+    """Largest serialized size [B]."""
+
+    def format(self) -> str:
+        """The text ``ros2 topic bw`` prints (units chosen by the rate, divisor 1000)."""
+        if self.bytes_per_s < 1000:
+            unit = _str_bytes
+        elif self.bytes_per_s < 1_000_000:
+            unit = _str_kilobytes
+        else:
+            unit = _str_megabytes
+        return (
+            f"{unit(self.bytes_per_s)}/s from {self.messages} messages\n\tMessage size mean: "
+            f"{unit(self.mean_bytes)} min: {unit(self.min_bytes)} max: {unit(self.max_bytes)}"
+        )
+
+
+def _str_bytes(num_bytes: float) -> str:
+    return f"{num_bytes:.0f} B"
+
+
+def _str_kilobytes(num_bytes: float) -> str:
+    return f"{num_bytes / 1000:.2f} KB"
+
+
+def _str_megabytes(num_bytes: float) -> str:
+    return f"{num_bytes / 1000 / 1000:.2f} MB"
+
+
+class BwWindow:
+    """Bandwidth from receive times and serialized sizes, as ``ros2 topic bw`` computes it.
+
+    Args:
+        window_size: messages kept (the oldest is dropped beyond this).
+    """
+
+    def __init__(self, window_size: int = BW_WINDOW):
+        self.window_size = window_size
+        self._times: deque[float] = deque(maxlen=window_size)
+        self._sizes: deque[int] = deque(maxlen=window_size)
+        self.messages = 0
+        """Messages received in total."""
+
+    def add(self, t_s: float, size: int) -> None:
+        """Record a message of ``size`` bytes received at ``t_s`` [s]."""
+        self._times.append(t_s)
+        self._sizes.append(size)
+        self.messages += 1
+
+    def stats(self, now_s: float) -> BwStats | None:
+        """The figures at ``now_s`` [s]; None before two messages or when time ran backwards."""
+        if len(self._times) < 2:
+            return None
+        t0 = self._times[0]
+        if now_s <= t0:
+            self._times.clear()
+            self._sizes.clear()
+            return None
+        n = len(self._sizes)
+        total = sum(self._sizes)
+        return BwStats(
+            bytes_per_s=total / (now_s - t0),
+            messages=n,
+            mean_bytes=total / n,
+            min_bytes=min(self._sizes),
+            max_bytes=max(self._sizes),
+        )
+
+
+# -- ROS side -------------------------------------------------------------------------------
+
+
+def _make_node() -> Node:
+    # Hidden name (leading underscore), as ros2cli's own nodes, so it stays out of node lists.
+    return rclpy.create_node(f"_scalecomm_topic_{os.getpid()}")
+
+
+def _wait_for_type(node: Node, topic: str) -> str:
+    """Block until ``topic`` is in the graph; its (first) type."""
+    warned = False
+    while rclpy.ok():
+        for name, types in node.get_topic_names_and_types():
+            if name == topic and types:
+                return types[0]
+        if not warned:
+            print(f"WARNING: topic [{topic}] does not appear to be published yet", file=sys.stderr)
+            warned = True
+        rclpy.spin_once(node, timeout_sec=0.1)
+    raise ExternalShutdownException()
+
+
+def _spin_until(node: Node, done, report) -> None:
+    """Spin until ``done()``; call ``report()`` every REPORT_PERIOD_S."""
+    next_report = time.monotonic() + REPORT_PERIOD_S
+    while rclpy.ok() and not done():
+        rclpy.spin_once(node, timeout_sec=0.05)
+        if time.monotonic() >= next_report:
+            report()
+            next_report += REPORT_PERIOD_S
+
+
+def _stop_condition(args, counter):
+    start = time.monotonic()
+
+    def done() -> bool:
+        if args.count is not None and counter() >= args.count:
+            return True
+        return args.duration is not None and time.monotonic() - start >= args.duration
+
+    return done
+
+
+def _emit(stats, as_json: bool, topic: str) -> None:
+    if stats is None:
+        print(f"no messages received on [{topic}]" if not as_json else json.dumps(None))
+    elif as_json:
+        print(json.dumps({"topic": topic, **asdict(stats)}))
+    else:
+        print(stats.format())
+    sys.stdout.flush()
+
+
+def run_list(node: Node, args) -> None:
+    deadline = time.monotonic() + args.spin_time
+    while rclpy.ok() and time.monotonic() < deadline:  # DDS discovery has no "done" signal
+        rclpy.spin_once(node, timeout_sec=0.05)
+    for name, types in sorted(node.get_topic_names_and_types()):
+        if not args.include_hidden_topics and any(p.startswith("_") for p in name.split("/")):
+            continue
+        print(f"{name} [{', '.join(types)}]")
+
+
+def run_hz(node: Node, args) -> None:
+    topic = node.resolve_topic_name(args.topic)
+    window = HzWindow(args.window)
+    clock = Clock(clock_type=ClockType.SYSTEM_TIME) if args.wall_time else node.get_clock()
+    msg_type = message_class(_wait_for_type(node, topic))
+    node.create_subscription(
+        msg_type,
+        topic,
+        lambda _raw: window.add(clock.now().nanoseconds),
+        qos_profile_sensor_data,
+        raw=True,
+    )
+    printed_at = 0
+
+    def report() -> None:
+        nonlocal printed_at
+        if window.messages != printed_at and not args.json:  # ros2 prints only on news
+            printed_at = window.messages
+            _emit(window.stats(), False, topic)
+
+    _spin_until(node, _stop_condition(args, lambda: window.messages), report)
+    if args.json or args.count is not None or args.duration is not None:
+        _emit(window.stats(), args.json, topic)
+
+
+def run_bw(node: Node, args) -> None:
+    topic = node.resolve_topic_name(args.topic)
+    window = BwWindow(args.window)
+    use_sim_time = node.get_parameter("use_sim_time").value
+    clock = node.get_clock()
+
+    def now_s() -> float:  # as ros2 topic bw: monotonic, or ROS time under use_sim_time
+        return clock.now().nanoseconds * 1e-9 if use_sim_time else time.monotonic()
+
+    msg_type = message_class(_wait_for_type(node, topic))
+    node.create_subscription(
+        msg_type,
+        topic,
+        lambda raw: window.add(now_s(), len(raw)),
+        qos_profile_sensor_data,
+        raw=True,
+    )
+    print(f"Subscribed to [{topic}]", file=sys.stderr)
+
+    def report() -> None:
+        if not args.json:
+            stats = window.stats(now_s())
+            if stats is not None:
+                _emit(stats, False, topic)
+
+    _spin_until(node, _stop_condition(args, lambda: window.messages), report)
+    if args.json or args.count is not None or args.duration is not None:
+        _emit(window.stats(now_s()), args.json, topic)
+
+
+def _positive_int(text: str) -> int:
+    value = int(text)
+    if value <= 0:
+        raise argparse.ArgumentTypeError("must be a positive integer")
+    return value
+
+
+def _add_stop_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--duration", type=float, metavar="S", help="stop S seconds after subscribing"
+    )
+    parser.add_argument("--count", type=_positive_int, metavar="N", help="stop after N messages")
+    parser.add_argument(
+        "--json", action="store_true", help="print only the final figures, as one JSON object"
+    )
+
+
+def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog=prog, description="Inspect ROS 2 topics.")
+    verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
+
+    p = verbs.add_parser("list", help="topic names and types")
+    p.add_argument(
+        "--spin-time",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="seconds to wait for discovery (default 1)",
+    )
+    p.add_argument("-a", "--include-hidden-topics", action="store_true")
+    p.set_defaults(run=run_list)
+
+    p = verbs.add_parser("hz", help="receive rate, as ros2 topic hz")
+    p.add_argument("topic")
+    p.add_argument(
+        "--window",
+        "-w",
+        type=_positive_int,
+        default=HZ_WINDOW,
+        help=f"gaps in the window (default {HZ_WINDOW})",
+    )
+    p.add_argument("--wall-time", action="store_true", help="time receptions with the system clock")
+    _add_stop_arguments(p)
+    p.set_defaults(run=run_hz)
+
+    p = verbs.add_parser("bw", help="bandwidth of serialized messages, as ros2 topic bw")
+    p.add_argument("topic")
+    p.add_argument(
+        "--window",
+        "-w",
+        type=_positive_int,
+        default=BW_WINDOW,
+        help=f"messages in the window (default {BW_WINDOW})",
+    )
+    _add_stop_arguments(p)
+    p.set_defaults(run=run_bw)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_arg_parser(prog).parse_args(remove_ros_args(args=argv))
+    rclpy.init(args=argv)
+    node = None
+    try:
+        node = _make_node()
+        args.run(node, args)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok():
+            raise  # a signal that shuts the context down inside spin_once is not an error
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,138 @@
+"""Fixtures for tests that start ROS 2 processes.
+
+Every ROS process gets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` and a ``ROS_DOMAIN_ID`` that no
+other test or run holds at the same time on this machine, even from another pytest session
+(:mod:`scalecomm_ros.domain`). Processes started through the ``procs`` fixture are stopped by PID
+when the test ends, pass or fail.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from scalecomm_ros.domain import reserve_domain_id, ros_environment
+
+REPO = Path(__file__).resolve().parents[2]
+PYTHON = sys.executable
+TALKER = Path(__file__).with_name("talker.py")
+
+
+@pytest.fixture
+def ros_env() -> Iterator[dict[str, str]]:
+    """Environment for child processes: a reserved ROS_DOMAIN_ID, discovery on localhost only."""
+    domain_id, holder = reserve_domain_id()
+    try:
+        yield ros_environment(domain_id)
+    finally:
+        holder.close()
+
+
+class Proc:
+    """A child process whose stdout lines are collected by a thread (no pipe can fill up)."""
+
+    def __init__(self, args: list[str], env: dict[str, str], cwd: Path):
+        self.args = args
+        self.popen = subprocess.Popen(
+            args,
+            env=env,
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            bufsize=1,
+        )
+        self.lines: queue.Queue[str] = queue.Queue()
+        self.stdout: list[str] = []
+        self.stderr: list[str] = []
+        threading.Thread(target=self._pump, args=(self.popen.stdout, True), daemon=True).start()
+        threading.Thread(target=self._pump, args=(self.popen.stderr, False), daemon=True).start()
+
+    def _pump(self, stream, is_stdout: bool) -> None:
+        for line in stream:
+            (self.stdout if is_stdout else self.stderr).append(line)
+            if is_stdout:
+                self.lines.put(line)
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def wait_for_line(self, predicate: Callable[[str], bool], timeout: float) -> str:
+        """The first (further) stdout line satisfying ``predicate``; fails the test on timeout."""
+        deadline = time.monotonic() + timeout
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                pytest.fail(
+                    f"no matching line from {self.args[:3]} in {timeout} s\n{self.output()}"
+                )
+            try:
+                line = self.lines.get(timeout=min(remaining, 0.2))
+            except queue.Empty:
+                if self.popen.poll() is not None and self.lines.empty():
+                    pytest.fail(
+                        f"{self.args[:3]} exited with {self.popen.returncode}\n{self.output()}"
+                    )
+                continue
+            if predicate(line):
+                return line
+
+    def wait(self, timeout: float) -> int:
+        try:
+            return self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"{self.args[:3]} still running after {timeout} s\n{self.output()}")
+
+    def output(self) -> str:
+        time.sleep(0.05)  # let the pump threads catch up
+        return "--- stdout\n" + "".join(self.stdout) + "--- stderr\n" + "".join(self.stderr)
+
+    def stop(self) -> None:
+        """SIGINT, then SIGKILL if it does not go within 5 s. Only this PID is signalled."""
+        if self.popen.poll() is not None:
+            return
+        self.popen.send_signal(signal.SIGINT)
+        try:
+            self.popen.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait(timeout=5)
+
+
+@pytest.fixture
+def procs(ros_env) -> Iterator[Callable[..., Proc]]:
+    """``start(*args)`` runs a child process in ``ros_env``; all are stopped at teardown."""
+    started: list[Proc] = []
+
+    def start(*args: str | os.PathLike, cwd: Path = REPO) -> Proc:
+        proc = Proc([str(a) for a in args], ros_env, cwd)
+        started.append(proc)
+        return proc
+
+    try:
+        yield start
+    finally:
+        for proc in reversed(started):
+            proc.stop()
+
+
+@pytest.fixture
+def talker(procs) -> Callable[..., Proc]:
+    """``talker(*args)`` starts tests/ros/talker.py (see its --help) and waits until it is ready."""
+
+    def start(*args: str, ready_timeout: float = 20.0) -> Proc:
+        proc = procs(PYTHON, TALKER, *args)
+        proc.wait_for_line(lambda line: line.startswith("ready"), ready_timeout)
+        return proc
+
+    return start
