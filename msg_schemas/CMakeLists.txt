@@ -10,6 +10,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/Observation.msg"
   "msg/Action.msg"
   "msg/Kpi.msg"
+  "msg/StepLabels.msg"
   DEPENDENCIES std_msgs
 )
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import inspect
 import sys
 from collections.abc import Sequence
 
@@ -23,6 +24,11 @@ VERBS: dict[str, tuple[str, str]] = {
     "launch": ("scalecomm_ros.launcher", "run sim + agents + recorder headless (like ros2 launch)"),
     "bandwidth": ("scalecomm_ros.bandwidth",
                   "bytes per topic of a recording; latent (continuous/token) vs raw scans"),
+    "trainer": ("scalecomm_ros.trainer_node",
+                "record runs; Phase I from recordings, Phase II, export, reload running agents"),
+    "ssl": ("policies.ssl", "Phase I self-supervised message learning (scalecomm/simclr/...)"),
+    "eval-repr": ("policies.eval_repr", "the representation-metrics table over methods/seeds"),
+    "ppo": ("policies.ppo", "Phase II PPO fine-tuning with communication"),
     "record": (
         "scalecomm_ros.recorder",
         "record topics to an MCAP file in the rosbag2 layout (like ros2 bag record)",
@@ -53,7 +59,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     target, _help = VERBS[args.verb]
     module_name, _, function = target.partition(":")
     verb_main = getattr(importlib.import_module(module_name), function or "main")
-    return verb_main(rest, prog=f"scalecomm {args.verb}") or 0
+    if "prog" in inspect.signature(verb_main).parameters:
+        return verb_main(rest, prog=f"scalecomm {args.verb}") or 0
+    return verb_main(rest) or 0
 
 
 if __name__ == "__main__":

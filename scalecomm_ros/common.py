@@ -21,6 +21,7 @@ from std_msgs.msg import String
 
 LATENT_TOPIC = "/scalecomm/latent"
 KPI_TOPIC = "/sim/kpi"
+LABELS_TOPIC = "/sim/labels"
 RELOAD_TOPIC = "/scalecomm/reload_policy"
 
 

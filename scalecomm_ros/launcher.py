@@ -127,7 +127,8 @@ def _agent_commands(args) -> list[tuple[str, list[str]]]:
 def _sim_command(args, trajectory: str) -> list[str]:
     params = {"layout": args.layout, "mode": args.mode, "episode_steps": args.steps,
               "episodes": args.episodes, "seed": args.seed, "expected_agents": args.agents,
-              "real_time_factor": args.real_time_factor, "trajectory_png": trajectory}
+              "real_time_factor": args.real_time_factor, "trajectory_png": trajectory,
+              "wait_for_recorder": True}
     ros = []
     for key, value in params.items():
         ros += ["-p", f"{key}:={json.dumps(value) if isinstance(value, str) else value}"]

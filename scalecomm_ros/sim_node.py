@@ -31,13 +31,15 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
-from scalecomm_msgs.msg import Action, Kpi, Observation
+from scalecomm_msgs.msg import Action, Kpi, Observation, StepLabels
 from sensor_msgs.msg import LaserScan
 from std_msgs.msg import String
 
 from scalecomm_ros.common import (
     KPI_TOPIC,
+    LABELS_TOPIC,
     LATCHED,
+    LATENT_TOPIC,
     RELIABLE,
     SENSOR,
     DropCounter,
@@ -60,6 +62,8 @@ PARAMETERS = {
     "startup_timeout": (60.0, "lockstep: wall seconds to wait for the expected agents [s]"),
     "expected_agents": (-1, "agents to wait for before step 0 (-1 = every robot, 0 = none)"),
     "trajectory_png": ("", "write the episode's trajectories to this PNG at its end"),
+    "wait_for_recorder": (False, "lockstep: also wait until a recorder follows every agent's "
+                                 "action and the latent topic before step 0"),
     "publish_scan": (True, "publish the raw LaserScan of every robot"),
 }
 
@@ -105,6 +109,9 @@ class SimNode(Node):
             self.action_subs.append(self.create_subscription(
                 Action, f"{ns}/action", lambda msg, i=i: self.on_action(i, msg), RELIABLE))
         self.status_pub = self.create_publisher(String, "/sim/status", LATCHED)
+        self.labels_pub = self.create_publisher(StepLabels, LABELS_TOPIC, RELIABLE)
+        self._last = {"rewards": np.zeros(self.num_robots),
+                      "events": np.zeros((1, self.num_robots), dtype=np.int64)}
         self._started = False
         self._step_wall = []
         self._published_at = time.monotonic()
@@ -158,7 +165,7 @@ class SimNode(Node):
             return
         if not self._started:
             self.refresh_live()
-            ready = self.live.sum() >= self.expected
+            ready = self.live.sum() >= self.expected and self._recorder_ready()
             waited = time.monotonic() - self._startup_began
             if ready or waited > self.params["startup_timeout"]:
                 if not ready:
@@ -171,6 +178,16 @@ class SimNode(Node):
                 time.monotonic() - self._published_at > self.params["action_timeout"]:
             self.advance()
 
+    def _recorder_ready(self) -> bool:
+        """With ``wait_for_recorder``: a recorder subscribes to every live agent's topics (the
+        agents' own latent subscriptions and ours on the actions count once each)."""
+        if not self.params["wait_for_recorder"]:
+            return True
+        live = np.flatnonzero(self.live)
+        return (self.count_subscribers(LATENT_TOPIC) >= len(live) + 1
+                and all(self.count_subscribers(f"/{robot_namespace(i)}/action") >= 2
+                        for i in live))
+
     def realtime_tick(self) -> None:
         if not self.finished:
             self.advance()
@@ -179,6 +196,8 @@ class SimNode(Node):
     def _start_episode(self) -> None:
         if self.episode > 0:
             self.world.reset([self.params["seed"] + self.episode])
+        self._last = {"rewards": np.zeros(self.num_robots),
+                      "events": np.zeros((1, self.num_robots), dtype=np.int64)}
         self._started = True
         self.pending = {}
         self.publish_state()
@@ -190,6 +209,7 @@ class SimNode(Node):
         self.missed_actions += self.num_robots - len(self.pending)
         self.pending = {}
         result = self.world.step(actions)
+        self._last = {"rewards": result.rewards[0], "events": result.events}
         self._step_wall.append(time.monotonic())
         if bool(result.truncated[0]):
             self.end_episode()
@@ -197,6 +217,9 @@ class SimNode(Node):
             self.publish_state()
 
     def end_episode(self) -> None:
+        step = int(self.world.step_count[0])
+        # The last step's rewards travel with labels of the terminal state (no observation).
+        self.publish_labels(stamp(step * self.config.physics.step_seconds), step)
         self.publish_kpi()
         kpis = self.world.kpis()
         self.get_logger().info(f"episode {self.episode} done: {json.dumps(kpis)}")
@@ -243,8 +266,22 @@ class SimNode(Node):
             self.obs_pubs[i].publish(msg)
             if self.params["publish_scan"]:
                 self.scan_pubs[i].publish(self.laser_scan(raw[0, i], sim_time, i))
+        self.publish_labels(sim_time, step)
         self.publish_kpi()
         self._published_at = time.monotonic()
+
+    def publish_labels(self, sim_time: Time, step: int) -> None:
+        labels = self.world.labels(self._last["events"])
+        msg = StepLabels()
+        msg.header.stamp = sim_time
+        msg.episode = self.episode
+        msg.step = step
+        msg.rewards = float_array(self._last["rewards"])
+        msg.phase = int8_array(labels["phase"][0])
+        msg.target_drop = [int(v) for v in labels["target_drop"][0]]
+        msg.congested = [bool(v) for v in labels["congested"][0]]
+        msg.event = int8_array(labels["event"][0])
+        self.labels_pub.publish(msg)
 
     def laser_scan(self, ranges: np.ndarray, sim_time: Time, i: int) -> LaserScan:
         cfg = self.lidar_cfg

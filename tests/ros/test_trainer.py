@@ -1,0 +1,93 @@
+"""The trainer: recordings become Phase I datasets; fit exports a policy that running agents
+reload without a restart."""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from tests.ros.conftest import REPO
+from tests.ros.test_nodes import CLI, _wait_live
+
+pytestmark = pytest.mark.ros
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory, untrained_policy_module):
+    import os
+
+    from scalecomm_ros.domain import reserve_domain_id, ros_environment
+
+    folder = tmp_path_factory.mktemp("rec")
+    domain_id, hold = reserve_domain_id(os.getpid() + 7)
+    try:
+        run = subprocess.run([*CLI, "launch", "warehouse", "--agents", "3", "--steps", "20",
+                              "--episodes", "2", "--seed", "4", "--policy",
+                              str(untrained_policy_module), "--log-dir", str(folder),
+                              "--record", str(folder / "run.mcap"), "--no-progress"],
+                             env=ros_environment(domain_id), cwd=REPO, capture_output=True,
+                             text=True, timeout=240)
+    finally:
+        hold.close()
+    assert run.returncode == 0, run.stdout + run.stderr
+    return folder / "run.mcap"
+
+
+@pytest.fixture(scope="module")
+def untrained_policy_module(tmp_path_factory):
+    from policies.runtime import export_untrained_policy
+    from sim_world import Warehouse, WarehouseConfig
+
+    path = tmp_path_factory.mktemp("policy") / "untrained.pt"
+    return export_untrained_policy(path, Warehouse(WarehouseConfig()).obs_layout)
+
+
+def test_recording_becomes_the_dataset_a_replay_in_sim_world_gives(recording):
+    from scalecomm_ros.mcap_dataset import load_recording
+    from sim_world import Warehouse, WarehouseConfig
+
+    buf = load_recording(recording)
+    assert buf.num_episodes == 2 and len(buf) == 2 * 20 * 3
+    for episode in (0, 1):
+        rows = buf.select_episodes([episode])
+        world = Warehouse(WarehouseConfig(episode_steps=20))
+        world.reset([4 + episode])  # the sim's episode n uses seed + n
+        for step in range(20):
+            obs = world.observe()
+            here = rows["step"] == step
+            np.testing.assert_array_equal(rows["obs_self"][here], obs["self"][0])
+            np.testing.assert_array_equal(rows["obs_tasks"][here], obs["tasks"][0])
+            np.testing.assert_array_equal(rows["obs_mask"][here], obs["mask"][0])
+            np.testing.assert_array_equal(rows["obs_scan"][here], obs["scan"][0])
+            result = world.step(rows["action"][here][None].astype(np.int64))
+            np.testing.assert_allclose(rows["reward"][here], result.rewards[0], atol=1e-6)
+            labels = world.labels(np.zeros((1, 3), dtype=np.int64))
+            if step + 1 < 20:
+                nxt = rows["step"] == step + 1
+                np.testing.assert_array_equal(rows["phase"][nxt], labels["phase"][0])
+                np.testing.assert_array_equal(rows["target_drop"][nxt], labels["target_drop"][0])
+        assert rows["done"][rows["step"] == 19].all() and not rows["done"][rows["step"] < 19].any()
+
+
+def test_fit_exports_a_policy_and_running_agents_reload_it(procs, ros_env, recording,
+                                                           untrained_policy_module, tmp_path):
+    procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+          "-p", "episode_steps:=100000")
+    procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy_module,
+          "--ros-args", "-p", "discovery_timeout:=2.0")
+    assert _wait_live(ros_env, 0)
+    tiny = ["--ssl-epochs", "1", "--ppo-iterations", "1", "--ssl-set", "batch_size=32",
+            "--ssl-set", "steps_per_epoch=2", "--ppo-set", "num_worlds=2",
+            "--ppo-set", "steps_per_iteration=64", "--ppo-set", "epochs=1",
+            "--ppo-set", "minibatch_size=64", "--ppo-set", "episode_steps=32"]
+    start = time.monotonic()
+    run = subprocess.run([*CLI, "trainer", "fit", "--recording", str(recording), "--out",
+                          str(tmp_path / "fit"), "--reload", "--no-progress", *tiny],
+                         env=ros_env, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert (tmp_path / "fit" / "ppo" / "policy.pt").is_file()
+    assert "agents now on the new policy: [0]" in run.stdout, run.stdout
+    assert time.monotonic() - start < 300
