@@ -106,6 +106,7 @@ class AgentNode(Node):
         self.pending: Observation | None = None
         self.pending_since = 0.0
         self.last_step = -1
+        self.episode = 0
         self.recent_sent: deque = deque(maxlen=8)  # our own broadcasts echo back a bit later
         self.latencies: list[float] = []
         self.decisions = 0
@@ -151,7 +152,8 @@ class AgentNode(Node):
         sender = int(msg.agent_id)
         if sender == self.agent_id:
             # Our own broadcast comes back to us; anything else claiming our id is forged.
-            if (int(msg.step), bytes(msg.latent), int(msg.prototype_id)) not in self.recent_sent:
+            if (int(msg.episode), int(msg.step), bytes(msg.latent),
+                int(msg.prototype_id)) not in self.recent_sent:
                 self.drops.drop("own_agent_id", f"a message claims to be amr_{sender}")
             return
         reason = self._latent_problem(msg, sender)
@@ -160,8 +162,9 @@ class AgentNode(Node):
             return
         vec = self.policy.receive(as_numpy(msg.latent), int(msg.prototype_id))
         history = self.peer_msgs[sender]
-        history[int(msg.step)] = vec
-        for old in [k for k in history if k < msg.step - 2]:
+        key = (int(msg.episode), int(msg.step))
+        history[key] = vec
+        for old in [k for k in history if k < (key[0], key[1] - 2)]:
             del history[old]
         self.peer_heard[sender] = time.monotonic()
         self.try_act()
@@ -170,13 +173,18 @@ class AgentNode(Node):
         if not 0 <= sender < self.num_robots:
             return ("unknown_agent", f"agent_id {sender} not in 0..{self.num_robots - 1}")
         latent = as_numpy(msg.latent)
-        now_step = self.pending.step if self.pending is not None else self.last_step
+        # The step we decide next: the pending observation's, or the one after our last.
+        if self.pending is not None:
+            now = (int(self.pending.episode), int(self.pending.step))
+        else:
+            now = (self.episode, self.last_step + 1)
         # Lockstep peers are exactly one step behind or level; realtime ones may lag a few.
         window = 1 if self.params["mode"] == "lockstep" else 10
-        if now_step >= 0 and msg.step + window < now_step:
-            return ("stale_step", f"from amr_{sender}: step {msg.step}, now {now_step}")
-        if now_step >= 0 and msg.step > now_step + window:
-            return ("future_step", f"from amr_{sender}: step {msg.step}, now {now_step}")
+        sent = (int(msg.episode), int(msg.step))
+        if self.last_step >= 0 and sent < (now[0], now[1] - window):
+            return ("stale_step", f"from amr_{sender}: episode/step {sent}, now {now}")
+        if self.last_step >= 0 and sent > (now[0], now[1] + window):
+            return ("future_step", f"from amr_{sender}: episode/step {sent}, now {now}")
         if len(latent) == 0:
             if not 0 <= msg.prototype_id < self.policy.codebook_size:
                 return ("bad_prototype_id", f"{msg.prototype_id} not in codebook of "
@@ -195,9 +203,11 @@ class AgentNode(Node):
         if reason:
             self.drops.drop(*reason)
             return
-        if msg.step <= self.last_step:  # a new episode started: forget the old messages
+        if msg.episode != self.episode:  # a new episode: the old messages mean nothing now
             for history in self.peer_msgs:
                 history.clear()
+            self.episode = int(msg.episode)
+            self.last_step = -1
         self.pending = msg
         self.pending_since = time.monotonic()
         self.try_act()
@@ -232,7 +242,8 @@ class AgentNode(Node):
         self.publish_status()
 
     # ---------------------------------------------------------------- deciding
-    def peers_ready(self, step: int) -> tuple[np.ndarray, np.ndarray] | None:
+    def peers_ready(self, step: int, episode: int | None = None
+                    ) -> tuple[np.ndarray, np.ndarray] | None:
         """(mask, vectors) of the peers' messages to use for ``step``; None while waiting."""
         now = time.monotonic()
         peers = np.arange(self.num_robots) != self.agent_id
@@ -243,9 +254,10 @@ class AgentNode(Node):
             for j in np.flatnonzero(have):
                 vectors[j] = self.peer_msgs[j][max(self.peer_msgs[j])]
             return have, vectors
-        have = peers & np.array([step - 1 in h for h in self.peer_msgs])
+        key = (self.episode if episode is None else episode, step - 1)
+        have = peers & np.array([key in h for h in self.peer_msgs])
         for j in np.flatnonzero(have):
-            vectors[j] = self.peer_msgs[j][step - 1]
+            vectors[j] = self.peer_msgs[j][key]
         if step == 0:
             return have, vectors  # nobody has spoken yet this episode
         # Wait for every peer not known to be gone (never heard counts as alive at start-up).
@@ -258,7 +270,7 @@ class AgentNode(Node):
         msg = self.pending
         if msg is None or self.action_pub is None:
             return
-        ready = self.peers_ready(msg.step)
+        ready = self.peers_ready(msg.step, int(msg.episode))
         if ready is None:
             return
         mask, vectors = ready
@@ -275,11 +287,13 @@ class AgentNode(Node):
         out = LatentMessage()
         out.header.stamp = msg.header.stamp
         out.agent_id = self.agent_id
+        out.episode = msg.episode
         out.step = msg.step
         out.prototype_id = int(proto)
         if self.params["message_mode"] == "continuous":
             out.latent = float_array(message)
-        self.recent_sent.append((int(out.step), bytes(out.latent), int(out.prototype_id)))
+        self.recent_sent.append((int(out.episode), int(out.step), bytes(out.latent),
+                                 int(out.prototype_id)))
         self.latent_pub.publish(out)
         act = Action()
         act.header.stamp = msg.header.stamp

@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from rclpy.executors import ExternalShutdownException
+
 from scalecomm_ros.domain import reserve_domain_id, ros_environment
 
 CLI = [sys.executable, "-m", "scalecomm_ros.cli"]
@@ -213,7 +215,7 @@ def run(args) -> int:
             progress.spin(0.1)
             if any(c.proc.poll() not in (None, 0) for c in agents + [recorder]):
                 break  # a child died: stop the run rather than wait for timeouts
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, ExternalShutdownException):
         interrupted = True
     finally:
         group.stop([sim] + agents)

@@ -68,19 +68,10 @@ def load_recording(path: str | Path, layout_name: str = "small") -> ReplayBuffer
 
 def _build(obs, actions, labels, obs_layout, layout, source, episode_length) -> ReplayBuffer:
     K, n_task = obs_layout.num_candidates, obs_layout.n_task
-    # Observations carry no episode id: the k-th observation of (agent, step) in time belongs to
-    # the k-th episode that has labels for that step.
-    episodes_at: dict[int, list[int]] = defaultdict(list)
-    for episode, step in sorted(labels):
-        episodes_at[step].append(episode)
-    seen: dict[tuple[int, int], int] = defaultdict(int)
-    rows = []
-    for agent, step, t in sorted(obs, key=lambda key: key[2]):
-        k = seen[(agent, step)]
-        seen[(agent, step)] += 1
-        if k < len(episodes_at.get(step, [])):  # else: no labels (recording started late)
-            rows.append((agent, step, t, episodes_at[step][k]))
-    # An action answers the latest observation of its (agent, step) received before it.
+    rows = [(agent, step, t, int(obs[(agent, step, t)].episode))
+            for agent, step, t in sorted(obs, key=lambda key: key[2])
+            if (int(obs[(agent, step, t)].episode), step) in labels]  # else: recording began late
+    # Actions carry no episode: one answers the latest observation of its (agent, step) before it.
     obs_times: dict[tuple[int, int], list[tuple[int, int]]] = defaultdict(list)
     for agent, step, t, episode in rows:
         obs_times[(agent, step)].append((t, episode))

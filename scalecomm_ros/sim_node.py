@@ -59,11 +59,11 @@ PARAMETERS = {
     "mode": ("lockstep", "lockstep (wait for every live agent) or realtime (fixed rate)"),
     "real_time_factor": (1.0, "realtime mode: simulated seconds per wall second"),
     "action_timeout": (2.0, "lockstep: wall seconds to wait for missing actions [s]"),
-    "startup_timeout": (60.0, "lockstep: wall seconds to wait for the expected agents [s]"),
+    "startup_timeout": (60.0, "wall seconds to wait for the expected agents before step 0 [s]"),
     "expected_agents": (-1, "agents to wait for before step 0 (-1 = every robot, 0 = none)"),
     "trajectory_png": ("", "write the episode's trajectories to this PNG at its end"),
-    "wait_for_recorder": (False, "lockstep: also wait until a recorder follows every agent's "
-                                 "action and the latent topic before step 0"),
+    "wait_for_recorder": (False, "also wait until a recorder follows every agent's action and "
+                                 "the latent topic before step 0"),
     "publish_scan": (True, "publish the raw LaserScan of every robot"),
 }
 
@@ -122,7 +122,6 @@ class SimNode(Node):
         else:
             period = self.config.physics.step_seconds / max(p["real_time_factor"], 1e-6)
             self.timer = self.create_timer(period, self.realtime_tick)
-            self._start_episode()
         self.get_logger().info(
             f"sim: layout {p['layout']} ({self.num_robots} robots), {p['mode']} mode, "
             f"{p['episode_steps']} steps x {p['episodes'] or 'unlimited'} episodes")
@@ -141,13 +140,13 @@ class SimNode(Node):
         step = int(self.world.step_count[0])
         if msg.agent_id != topic_id:
             self.drops.drop("wrong_agent_id", f"{msg.agent_id} on amr_{topic_id}/action")
+        elif not 0 <= msg.choice <= self.K:
+            self.drops.drop("out_of_range",
+                            f"amr_{topic_id} choice {msg.choice} not in 0..{self.K}")
         elif msg.step < step:
             self.drops.drop("stale_step", f"amr_{topic_id} step {msg.step} < {step}")
         elif msg.step > step:
             self.drops.drop("future_step", f"amr_{topic_id} step {msg.step} > {step}")
-        elif not 0 <= msg.choice <= self.K:
-            self.drops.drop("out_of_range",
-                            f"amr_{topic_id} choice {msg.choice} not in 0..{self.K}")
         elif topic_id in self.pending:
             self.drops.drop("duplicate", f"amr_{topic_id} step {msg.step}")
         else:
@@ -164,14 +163,7 @@ class SimNode(Node):
         if self.finished:
             return
         if not self._started:
-            self.refresh_live()
-            ready = self.live.sum() >= self.expected and self._recorder_ready()
-            waited = time.monotonic() - self._startup_began
-            if ready or waited > self.params["startup_timeout"]:
-                if not ready:
-                    self.get_logger().warning(
-                        f"starting with {int(self.live.sum())} of {self.expected} agents")
-                self._start_episode()
+            self.wait_for_agents()
             return
         self.refresh_live()
         if self._all_live_acted() or \
@@ -189,8 +181,23 @@ class SimNode(Node):
                         for i in live))
 
     def realtime_tick(self) -> None:
-        if not self.finished:
+        if self.finished:
+            return
+        if not self._started:
+            self.wait_for_agents()
+        else:
             self.advance()
+
+    def wait_for_agents(self) -> None:
+        """Step 0 goes out once the expected agents (and recorder) are there, or on timeout."""
+        self.refresh_live()
+        ready = self.live.sum() >= self.expected and self._recorder_ready()
+        waited = time.monotonic() - self._startup_began
+        if ready or waited > self.params["startup_timeout"]:
+            if not ready:
+                self.get_logger().warning(
+                    f"starting with {int(self.live.sum())} of {self.expected} agents")
+            self._start_episode()
 
     # ---------------------------------------------------------------- stepping
     def _start_episode(self) -> None:
@@ -256,6 +263,7 @@ class SimNode(Node):
             msg.header.stamp = sim_time
             msg.header.frame_id = f"{robot_namespace(i)}/base_link"
             msg.agent_id = i
+            msg.episode = self.episode
             msg.step = step
             msg.layout_version = version
             msg.self_features = float_array(obs["self"][0, i])

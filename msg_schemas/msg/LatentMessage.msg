@@ -6,6 +6,7 @@
 
 std_msgs/Header header   # stamp: when the message was produced (sim time under use_sim_time)
 uint16 agent_id          # sender's robot id (0-based, matches the amr_<id> namespace)
+uint32 episode           # episode of the step (from the observation it answers)
 uint32 step              # decision step the message was computed at
 float32[] latent         # unit-norm message vector; empty in token mode
 int16 prototype_id       # codebook index; -1 when none

@@ -4,6 +4,7 @@
 
 std_msgs/Header header      # stamp: sim time of the step
 uint16 agent_id             # robot id this observation is for
+uint32 episode              # episode index since the sim started (0-based)
 uint32 step                 # decision step (the matching Action must carry the same step)
 string layout_version       # ObservationLayout.version, e.g. "scalecomm-obs/1"
 float32[] self_features     # n_self self features, normalised as the layout says

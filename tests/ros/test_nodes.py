@@ -19,6 +19,8 @@ from tests.ros.conftest import PYTHON, REPO
 pytestmark = pytest.mark.ros
 
 CLI = [PYTHON, "-m", "scalecomm_ros.cli"]
+# A realtime sim at 20 steps/s that starts as soon as one agent (amr_0) is live.
+REALTIME_SIM = ["-p", "mode:=realtime", "-p", "real_time_factor:=20.0", "-p", "expected_agents:=1"]
 
 
 @pytest.fixture(scope="module")
@@ -103,7 +105,7 @@ def _wait_live(ros_env, agent_id: int, timeout: float = 60) -> bool:
 
 
 def test_bad_input_is_dropped_counted_and_survived(procs, ros_env, untrained_policy, tmp_path):
-    sim = procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+    sim = procs(*CLI, "sim", "--ros-args", *REALTIME_SIM,
                 "-p", "episode_steps:=100000", "-p", "episodes:=1")
     agent = procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy,
                   "--ros-args", "-p", "discovery_timeout:=2.0")
@@ -135,7 +137,7 @@ def test_policy_reload_without_restart(procs, ros_env, untrained_policy, tmp_pat
 
     other = export_untrained_policy(tmp_path / "other.pt", Warehouse(WarehouseConfig()).obs_layout,
                                     seed=1)
-    procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+    procs(*CLI, "sim", "--ros-args", *REALTIME_SIM,
           "-p", "episode_steps:=100000")
     agent = procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy,
                   "--ros-args", "-p", "discovery_timeout:=2.0")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from tests.ros.conftest import REPO
-from tests.ros.test_nodes import CLI, _wait_live
+from tests.ros.test_nodes import CLI, REALTIME_SIM, _wait_live
 
 pytestmark = pytest.mark.ros
 
@@ -74,7 +74,7 @@ def test_recording_becomes_the_dataset_a_replay_in_sim_world_gives(recording):
 
 def test_fit_exports_a_policy_and_running_agents_reload_it(procs, ros_env, recording,
                                                            untrained_policy_module, tmp_path):
-    procs(*CLI, "sim", "--ros-args", "-p", "mode:=realtime", "-p", "real_time_factor:=20.0",
+    procs(*CLI, "sim", "--ros-args", *REALTIME_SIM,
           "-p", "episode_steps:=100000")
     procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", untrained_policy_module,
           "--ros-args", "-p", "discovery_timeout:=2.0")
