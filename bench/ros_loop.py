@@ -6,6 +6,9 @@ For 3, 8 and 32 agents (layouts small, medium, large), with one process per agen
 agents of a run in one process (``agents --ids``), it runs ``scalecomm launch warehouse`` twice:
 
 * lockstep: steps/s over the whole episode (wall clock from the first to the last KPI);
+One process per agent for 32 agents (32 torch + rclpy processes on 2 cores) is skipped unless
+``--max-processes 32``: measured once, it drove the load average to 50.
+
 * realtime at 10 Hz (real-time factor 10, one decision step = 1 simulated second): decision
   latency from observation receipt to action publish (median, p99, from the agents' own status
   reports in the recording) and missed actions (actions that did not arrive within their step).
@@ -27,20 +30,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from scalecomm_ros.launcher import child_pids  # noqa: E402
+
 LAYOUT_FOR = {3: "small", 8: "medium", 32: "large"}
-
-
-def _children(pid: int) -> list[int]:
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry.name))
-    return out
 
 
 def _rss_mb(pid: int) -> float:
@@ -51,6 +43,13 @@ def _rss_mb(pid: int) -> float:
     except OSError:
         pass
     return 0.0
+
+
+def _is_agent(pid: int) -> bool:
+    try:
+        return b" agent" in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
+    except OSError:  # it just exited
+        return False
 
 
 def _policy(layout: str, folder: Path) -> Path:
@@ -91,9 +90,8 @@ def run_once(agents: int, per_process: int, mode: str, steps: int, folder: Path)
     rss: list[float] = []
     while proc.poll() is None:
         time.sleep(1.0)
-        kids = [k for k in _children(proc.pid)]
-        agent_rss = [_rss_mb(k) for k in kids if "agent" in Path(f"/proc/{k}/cmdline")
-                     .read_bytes().decode(errors="replace")]
+        kids = child_pids(proc.pid)
+        agent_rss = [_rss_mb(k) for k in kids if _is_agent(k)]
         if agent_rss:
             rss = agent_rss
     wall = time.monotonic() - start
@@ -126,14 +124,17 @@ def _kpi_span(mcap: Path) -> float | None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--quick", action="store_true", help="3 and 8 agents only")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[3, 8, 32],
+                        choices=sorted(LAYOUT_FOR), help="fleet sizes to run")
+    parser.add_argument("--max-processes", type=int, default=8,
+                        help="skip one-process-per-agent runs above this many agents")
     parser.add_argument("--json", help="also write the rows as JSON")
     args = parser.parse_args(argv)
     rows = []
-    sizes = (3, 8) if args.quick else (3, 8, 32)
     with tempfile.TemporaryDirectory(prefix="ros_loop_") as tmp:
-        for agents in sizes:
-            for per in sorted({1, agents}):
+        for agents in args.sizes:
+            layouts = {agents} if agents > args.max_processes else {1, agents}
+            for per in sorted(layouts | ({8} if agents > 8 else set())):
                 for mode in ("lockstep", "realtime"):
                     row = run_once(agents, per, mode, args.steps, Path(tmp))
                     rows.append(row)

@@ -335,15 +335,17 @@ class Lidar:
         column, cell, product, gathered, grid = self._buffers
         return column[:total], cell[:total], product[:total], gathered[:total], grid[:grid_size]
 
-    def add_noise(self, ranges: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def add_noise(self, ranges: np.ndarray, rng) -> np.ndarray:
         """Range noise as :meth:`scan` applies it, for callers that draw it per world.
 
         Parameters
         ----------
         ranges : np.ndarray, shape (..., beams)
             Exact ranges [m].
-        rng : np.random.Generator
-            Source of the noise; draws one float32 normal per beam.
+        rng : np.random.Generator or a sequence of them
+            Source of the noise; draws one float32 normal per beam. With one generator per
+            entry of the leading axis (one per world), entry m's noise comes from ``rng[m]``
+            exactly as if that world were scanned alone.
 
         Returns
         -------
@@ -353,7 +355,10 @@ class Lidar:
         """
         cfg = self.config
         range_max = np.float32(cfg.range_max)
-        noise = rng.standard_normal(ranges.shape, dtype=np.float32)
+        if isinstance(rng, np.random.Generator):
+            noise = rng.standard_normal(ranges.shape, dtype=np.float32)
+        else:
+            noise = np.stack([g.standard_normal(ranges.shape[1:], dtype=np.float32) for g in rng])
         noise *= np.float32(cfg.noise_std)
         noise[ranges >= range_max] = 0.0
         noise += ranges

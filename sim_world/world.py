@@ -107,6 +107,8 @@ class Warehouse:
         self.rngs = [np.random.default_rng(0) for _ in range(M)]
         self.spaces: list[pymunk.Space] = [None] * M
         self.bodies: list[pymunk.Body] = [None] * (M * R)
+        self._velocity_cmd: list[np.ndarray] = [None] * M
+        self._velocity_buf: list[pymunk_batch.Buffer] = [None] * M
         self.step_count = np.zeros(M, dtype=np.int64)
         self.pos = np.zeros((M, R, 2))
         self.vel = np.zeros((M, R, 2))
@@ -210,7 +212,10 @@ class Warehouse:
         pymunk_batch.get_space_bodies(space, pymunk_batch.BodyFields.BODY_ID, ids)
         native = np.frombuffer(ids.int_buf(), dtype=np.int64).tolist()
         self._native_rows = [native.index(b.id) for b in self.bodies[m * R:(m + 1) * R]]
-        self._native_count = len(native)
+        # A velocity command array bound once to a batch buffer: later writes need no copy.
+        self._velocity_cmd[m] = np.zeros((len(native), 2))
+        self._velocity_buf[m] = pymunk_batch.Buffer()
+        self._velocity_buf[m].set_float_buf(self._velocity_cmd[m])
         self.spaces[m] = space
 
     # ------------------------------------------------------------------ tasks
@@ -364,10 +369,9 @@ class Warehouse:
         limit = ph.max_accel * dt
         # pymunk's batch API moves all bodies of a space in one call: per-body attribute access
         # cost ~3 us each and dominated large fleets.
-        write, read = pymunk_batch.Buffer(), pymunk_batch.Buffer()
+        read = pymunk_batch.Buffer()
         state = np.empty((M, R, 4))
         rows = self._native_rows  # same for every world: identical construction order
-        velocities = np.zeros((self._native_count, 2))
         for _ in range(ph.substeps):
             target = self.targets()
             v_des = self._desired_velocity(target)
@@ -375,9 +379,8 @@ class Warehouse:
             norm = np.sqrt(np.einsum("mrk,mrk->mr", dv, dv))[..., None]
             cmd = self.vel + dv * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
             for m, space in enumerate(self.spaces):
-                velocities[rows] = cmd[m]
-                write.set_float_buf(velocities.ravel())
-                pymunk_batch.set_space_bodies(space, _VELOCITY_FIELD, write)
+                self._velocity_cmd[m][rows] = cmd[m]
+                pymunk_batch.set_space_bodies(space, _VELOCITY_FIELD, self._velocity_buf[m])
                 space.step(dt)
                 read.clear()
                 pymunk_batch.get_space_bodies(space, _STATE_FIELDS, read)
@@ -520,7 +523,7 @@ class Warehouse:
         clean = self.lidar.scan(self.pos, self.heading)
         if self.config.lidar.noise_std <= 0:
             return clean
-        return np.stack([self.lidar.add_noise(clean[m], rng) for m, rng in enumerate(self.rngs)])
+        return self.lidar.add_noise(clean, self.rngs)
 
     def snapshot(self, m: int) -> dict:
         """What a picture of world ``m`` needs: robots, their phases and the unpicked tasks."""

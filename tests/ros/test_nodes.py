@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from scalecomm_ros.launcher import child_pids
 from tests.ros import bad_inputs
 from tests.ros.conftest import PYTHON, REPO
 
@@ -193,19 +194,6 @@ def test_second_node_with_the_same_id_refuses_to_start(procs, ros_env, untrained
     assert "already publishes /amr_1/action" in second.stderr + second.stdout
 
 
-def _children(pid: int) -> set[int]:
-    kids = set()
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                kids.add(int(entry.name))
-    return kids
-
-
 def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_policy):
     proc = subprocess.Popen([*CLI, "launch", "warehouse", "--agents", "3", "--steps", "100000",
                              "--policy", str(untrained_policy), "--log-dir", str(tmp_path),
@@ -213,10 +201,10 @@ def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_p
                             stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 60
-        kids = set()
+        kids: set[int] = set()
         while time.monotonic() < deadline and len(kids) < 5:  # recorder, 3 agents, sim
             time.sleep(0.5)
-            kids = _children(proc.pid)
+            kids = set(child_pids(proc.pid))
         assert len(kids) == 5, kids
         time.sleep(5)
         proc.send_signal(signal.SIGINT)
@@ -230,7 +218,7 @@ def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_p
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        for k in _children(proc.pid):
+        for k in child_pids(proc.pid):
             os.kill(k, signal.SIGKILL)
 
 
