@@ -1,0 +1,331 @@
+"""The representation table: SimCLR, MoCo, SwAV, SCALE-COMM and its three ablations, side by side
+with the paper's Table "Comparison of communication representation metrics".
+
+    python -m policies.eval_repr --out runs/ssl_table              # paper settings, 3 seeds
+    python -m policies.eval_repr --seeds 0 --epochs 2 --out /tmp/t # quick look
+
+Every variant trains on the same replay buffer D (training split) with the same config except its
+method / ablation and seed, in one process; for each seed all variants advance one epoch at a
+time in turn, so that the seconds per epoch compare under the same machine load. The metrics of
+:mod:`policies.repr_metrics` are computed on the held-out evaluation split. Writes
+``results.json`` (one record per variant and seed, appended as seeds finish; ``--resume`` skips
+the runs already there), ``table.md``, ``table.csv`` and ``table.png`` to ``--out``, and prints
+the Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from policies.config import apply_override, config_from_dict, config_to_dict
+from policies.data import load_split
+from policies.encoder import MessageEncoder
+from policies.repr_metrics import METRICS, evaluate
+from policies.ssl import (
+    ABLATIONS,
+    SSLConfig,
+    Trainer,
+    add_config_arguments,
+    config_from_args,
+    write_outputs,
+)
+
+VARIANTS: dict[str, tuple[str, str, list[str]]] = {
+    # key: (table label, method, ablation overrides)
+    "simclr": ("SimCLR", "simclr", []),
+    "moco": ("MoCo", "moco", []),
+    "swav": ("SwAV", "swav", []),
+    "scalecomm": ("SCALE-COMM", "scalecomm", []),
+    "no_contrast": ("w/o Contrastive Alignment", "scalecomm", ABLATIONS["no_contrast"]),
+    "no_proto": ("w/o Prototype Distillation", "scalecomm", ABLATIONS["no_proto"]),
+    "no_curriculum": ("w/o Curriculum Scheduling", "scalecomm", ABLATIONS["no_curriculum"]),
+}
+
+PAPER: dict[str, tuple[float, float, float, float, float]] = {
+    # R@1, Temp@1, ProtoNMI, ProbeAcc, CKA(m,z); paper Table "Comparison of communication
+    # representation metrics" (40 episodes, 30 epochs)
+    "simclr": (0.663, 0.040, 0.012, 0.894, 0.200),
+    "moco": (0.678, 0.041, 0.028, 0.905, 0.566),
+    "swav": (0.688, 0.040, 0.394, 0.377, 0.978),
+    "scalecomm": (0.984, 0.046, 0.873, 0.995, 0.999),
+    "no_contrast": (0.712, 0.041, 0.801, 0.934, 0.862),
+    "no_proto": (0.961, 0.045, 0.392, 0.884, 0.983),
+    "no_curriculum": (0.912, 0.040, 0.805, 0.927, 0.934),
+}
+REFERENCES: dict[str, str] = {
+    # rows that are not in the paper: what the metrics give without any SSL training
+    "untrained": "Untrained encoder (reference)",
+    "raw": "Raw observation (reference)",
+}
+LABELS = {**{k: v[0] for k, v in VARIANTS.items()}, **REFERENCES}
+
+PAPER_RUNTIME_OVERHEAD = 0.77
+"""SCALE-COMM's runtime over the lighter baselines in the paper (+77%; CPU +82%)."""
+PAPER_CPU_OVERHEAD = 0.82
+
+
+def variant_config(base: SSLConfig, variant: str, seed: int) -> SSLConfig:
+    _, method, overrides = VARIANTS[variant]
+    data = config_to_dict(base)
+    for item in [f"method={method}", f"seed={seed}", *overrides]:
+        apply_override(data, item)
+    return config_from_dict(SSLConfig, data)
+
+
+class RawObservation(nn.Module):
+    """The standardised flat observation as both "latent" and (row-normalised) "message"."""
+
+    def __init__(self, flat: torch.Tensor):
+        super().__init__()
+        self.mean, self.std = flat.mean(0), flat.std(0).clamp(min=1e-6)
+
+    def forward(self, flat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = (flat - self.mean) / self.std
+        return x, F.normalize(x, dim=1)
+
+
+def reference_metrics(eval_buf, base: SSLConfig, seed: int, metric_seed: int, probe_fraction):
+    """Metrics of an untrained encoder (initialised with ``seed``) and of the raw observation."""
+    torch.manual_seed(seed)
+    untrained = MessageEncoder(eval_buf.layout, base.encoder)
+    raw = RawObservation(torch.from_numpy(eval_buf.flat_observations()))
+    out = {}
+    for name, model in (("untrained", untrained), ("raw", raw)):
+        out[name] = evaluate(
+            model, eval_buf, base.augment, None, num_clusters=base.loss.num_prototypes,
+            seed=metric_seed, probe_fraction=probe_fraction,
+        )  # fmt: skip
+    return out
+
+
+def run_table(
+    base: SSLConfig,
+    seeds: list[int],
+    variants: list[str],
+    out: Path,
+    metric_seed: int = 0,
+    probe_fraction: float = 0.7,
+    resume: bool = False,
+    keep_runs: bool = True,
+) -> list[dict]:
+    """Train and evaluate every (seed, variant); returns the records (also in results.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    results_path = out / "results.json"
+    records: list[dict] = []
+    if resume and results_path.exists():
+        records = json.loads(results_path.read_text())["records"]
+    done = {(r["variant"], r["seed"]) for r in records}
+    if not base.data.cache_dir:
+        base.data.cache_dir = str(out / "data")
+    train_buf = load_split(base.data, "train")
+    eval_buf = load_split(base.data, "eval")
+    print(
+        f"D: {len(train_buf)} rows ({train_buf.num_episodes} episodes); held-out: "
+        f"{len(eval_buf)} rows ({eval_buf.num_episodes} episodes), "
+        f"{eval_buf.num_categories} task categories"
+    )
+    for seed in seeds:
+        if ("raw", seed) not in done:
+            refs = reference_metrics(eval_buf, base, seed, metric_seed, probe_fraction)
+            for name, metrics in refs.items():
+                records.append({"variant": name, "seed": seed, **metrics,
+                                "seconds_per_epoch": float("nan"),
+                                "cpu_seconds_per_epoch": float("nan")})  # fmt: skip
+        todo = [v for v in variants if (v, seed) not in done]
+        # all variants of a seed advance epoch by epoch in turn, so that changes in machine load
+        # hit every method alike and the seconds per epoch compare
+        trainers = {v: Trainer(variant_config(base, v, seed), train_buf) for v in todo}
+        for epoch in range(base.epochs):
+            for trainer in trainers.values():
+                trainer.run_epoch()
+            if trainers and (epoch + 1) % 5 == 0:
+                print(f"[seed {seed}] epoch {epoch + 1}/{base.epochs}", flush=True)
+        for variant, trainer in trainers.items():
+            result = trainer.result()
+            metrics = evaluate(
+                result.method.online, eval_buf, result.config.augment, result.method.prototypes(),
+                num_clusters=result.config.loss.num_prototypes, seed=metric_seed,
+                probe_fraction=probe_fraction,
+            )  # fmt: skip
+            if keep_runs:
+                write_outputs(result, out / "runs" / variant / f"seed{seed}")
+            record = {
+                "variant": variant, "seed": seed, **metrics,
+                "seconds_per_epoch": result.seconds_per_epoch,
+                "cpu_seconds_per_epoch": result.cpu_seconds_per_epoch,
+                "final_loss": result.history[-1]["loss/total"],
+            }  # fmt: skip
+            records.append(record)
+            results_path.write_text(
+                json.dumps({"config": config_to_dict(base), "records": records}, indent=1)
+            )
+            shown = ", ".join(f"{k} {metrics[k]:.3f}" for k in METRICS)
+            print(f"[seed {seed}] {variant}: {shown}; {result.seconds_per_epoch:.2f} s/epoch")
+    return records
+
+
+def summarise(records: list[dict]) -> dict[str, dict[str, tuple[float, float, int]]]:
+    """variant -> column -> (mean, sd (ddof=1, 0 for one seed), seeds)."""
+    columns = [*METRICS, "seconds_per_epoch", "cpu_seconds_per_epoch"]
+    summary: dict[str, dict[str, tuple[float, float, int]]] = {}
+    for variant in LABELS:
+        rows = [r for r in records if r["variant"] == variant]
+        if not rows:
+            continue
+        summary[variant] = {}
+        for col in columns:
+            values = np.array([r[col] for r in rows], dtype=float)
+            sd = float(values.std(ddof=1)) if len(values) > 1 else 0.0
+            summary[variant][col] = (float(values.mean()), sd, len(values))
+    return summary
+
+
+def runtime_ratios(summary) -> dict[str, float]:
+    """SCALE-COMM seconds per epoch over SimCLR's (wall and CPU), when both ran."""
+    if "scalecomm" not in summary or "simclr" not in summary:
+        return {}
+    s, b = summary["scalecomm"], summary["simclr"]
+    return {
+        "wall": s["seconds_per_epoch"][0] / b["seconds_per_epoch"][0],
+        "cpu": s["cpu_seconds_per_epoch"][0] / b["cpu_seconds_per_epoch"][0],
+    }
+
+
+def markdown_table(summary, command: str = "") -> str:
+    seeds = max((v["R@1"][2] for v in summary.values()), default=0)
+    lines = [
+        f"Ours: mean ± sd over {seeds} seed(s); the paper's value in parentheses. The two "
+        "reference rows (not in the paper) score an untrained encoder and the standardised raw "
+        "observation with the same metrics.",
+        "",
+        "| Model | " + " | ".join(METRICS) + " | s/epoch | CPU s/epoch |",
+        "|---" * (len(METRICS) + 3) + "|",
+    ]
+    for variant, cols in summary.items():
+        label = LABELS[variant]
+        if variant.startswith("no_"):
+            label = "&nbsp;&nbsp;" + label
+        paper = PAPER.get(variant)
+        cells = [
+            f"{cols[m][0]:.3f} ± {cols[m][1]:.3f}" + (f" ({paper[i]:.3f})" if paper else "")
+            for i, m in enumerate(METRICS)
+        ]
+        if variant in REFERENCES:
+            cells += ["-", "-"]
+        else:
+            sec = cols["seconds_per_epoch"]
+            cells += [f"{sec[0]:.2f} ± {sec[1]:.2f}", f"{cols['cpu_seconds_per_epoch'][0]:.2f}"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    ratios = runtime_ratios(summary)
+    if ratios:
+        lines += [
+            "",
+            f"Runtime: SCALE-COMM / SimCLR seconds per epoch = {ratios['wall']:.2f} wall "
+            f"({100 * (ratios['wall'] - 1):+.0f}%), {ratios['cpu']:.2f} CPU "
+            f"({100 * (ratios['cpu'] - 1):+.0f}%); the paper: +{100 * PAPER_RUNTIME_OVERHEAD:.0f}% "
+            f"runtime, +{100 * PAPER_CPU_OVERHEAD:.0f}% CPU; our goal: at most +25%.",
+        ]
+    if command:
+        lines += ["", f"Command: `{command}`"]
+    return "\n".join(lines) + "\n"
+
+
+def write_csv(summary, path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        header = ["variant"]
+        for m in [*METRICS, "seconds_per_epoch", "cpu_seconds_per_epoch"]:
+            header += [f"{m} mean", f"{m} sd"]
+        writer.writerow(header + ["seeds"] + [f"paper {m}" for m in METRICS])
+        for variant, cols in summary.items():
+            row = [variant]
+            for m in [*METRICS, "seconds_per_epoch", "cpu_seconds_per_epoch"]:
+                row += [f"{cols[m][0]:.6f}", f"{cols[m][1]:.6f}"]
+            paper = PAPER.get(variant, (float("nan"),) * len(METRICS))
+            writer.writerow(row + [cols["R@1"][2]] + list(paper))
+
+
+def plot_table(summary, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    variants = [v for v in summary if v in VARIANTS]
+    x = np.arange(len(variants))
+    fig, axes = plt.subplots(1, len(METRICS) + 1, figsize=(4 * (len(METRICS) + 1), 4.2))
+    for i, metric in enumerate(METRICS):
+        axis = axes[i]
+        means = [summary[v][metric][0] for v in variants]
+        sds = [summary[v][metric][1] for v in variants]
+        axis.bar(x, means, yerr=sds, capsize=3, color="tab:blue", label="ours")
+        axis.scatter(x, [PAPER[v][i] for v in variants], color="tab:red", zorder=3,
+                     marker="_", s=300, label="paper")  # fmt: skip
+        axis.set_title(metric)
+        axis.set_ylim(0, 1.05)
+    runtime = [summary[v]["seconds_per_epoch"][0] for v in variants]
+    axes[-1].bar(x, runtime, yerr=[summary[v]["seconds_per_epoch"][1] for v in variants],
+                 capsize=3, color="tab:gray")  # fmt: skip
+    axes[-1].set_title("seconds / SSL epoch")
+    for axis in axes:
+        axis.set_xticks(x, [LABELS[v].replace("w/o ", "w/o\n") for v in variants],
+                        rotation=60, ha="right", fontsize=7)  # fmt: skip
+        axis.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_table(records: list[dict], out: Path, command: str = "") -> str:
+    summary = summarise(records)
+    text = markdown_table(summary, command)
+    (out / "table.md").write_text(text)
+    write_csv(summary, out / "table.csv")
+    plot_table(summary, out / "table.png")
+    return text
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``scalecomm eval-repr`` / ``python -m policies.eval_repr``."""
+    parser = argparse.ArgumentParser(
+        prog="scalecomm eval-repr", description=__doc__.split("\n\n")[0]
+    )
+    parser.add_argument("--out", default="runs/ssl_table", help="output directory")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="training seeds")
+    parser.add_argument(
+        "--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS),
+        help="rows of the table",
+    )  # fmt: skip
+    parser.add_argument("--metric-seed", type=int, default=0, help="seed of eval views / k-means")
+    parser.add_argument("--probe-fraction", type=float, default=0.7, help="probe train episodes")
+    parser.add_argument("--resume", action="store_true", help="keep finished runs of results.json")
+    parser.add_argument("--no-runs", action="store_true", help="do not keep per-run outputs")
+    parser.add_argument("--command", default="", help="command line to print under the table")
+    add_config_arguments(parser)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(argv)
+    if args.ablation:
+        parser.error("--ablation is not used here: the ablations are rows of the table")
+    base = config_from_args(args)
+    out = Path(args.out)
+    records = run_table(
+        base, args.seeds, args.variants, out, args.metric_seed, args.probe_fraction,
+        resume=args.resume, keep_runs=not args.no_runs,
+    )  # fmt: skip
+    command = args.command or "python -m policies.eval_repr " + " ".join(argv)
+    print(write_table(records, out, command))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

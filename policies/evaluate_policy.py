@@ -1,0 +1,299 @@
+"""The throughput table: reference policies and trained PPO policies on held-out worlds.
+
+    python -m policies.evaluate_policy --runs runs/ppo_table --out runs/ppo_table/table
+    python -m policies.evaluate_policy --policy policies/default_policy/scalecomm_small.pt
+
+Paper, "Throughput and Efficiency Analysis": ``small`` preset (3 agents), 300-step episodes,
+deliveries per episode (mean +- sd) and unassigned time (% of agent steps idle while open tasks
+waited). Every row is evaluated on the same held-out worlds (world seeds 10,000 + e, e < episodes;
+training worlds start at 10,000,000, see :data:`policies.ppo.TRAIN_SEED_STRIDE`). Learned
+policies act greedily (argmax of the logits) with the peers' previous-step messages, as the agent
+node does.
+
+``--runs DIR`` expects ``DIR/<row>/seed<N>/checkpoint.pt`` (what ``bench/ppo_table.py`` trains);
+rows: scratch, nomsg, simclr, moco, swav, scalecomm, token. The mean +- sd of a learned row is over
+all seeds x episodes; "seed sd" is the sd of the per-seed means. Writes ``<out>.md``, ``<out>.json``
+and ``<out>.png`` (bars + learning curves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from policies.agent_model import AgentModel
+from sim_world import BatchedWarehouseEnv, WarehouseConfig
+from sim_world.evaluate import run_episodes
+
+EVAL_SEED = 10_000
+REFERENCE_ROWS = (("random", "random"), ("greedy", "greedy (nearest task)"),
+                  ("auction", "decentralised auction"), ("oracle", "centralised oracle"))
+LEARNED_ROWS = (
+    ("scratch", "PPO from scratch"),
+    ("nomsg", "PPO without messages (SCALE-COMM init)"),
+    ("simclr", "PPO, SimCLR init"),
+    ("moco", "PPO, MoCo init"),
+    ("swav", "PPO, SwAV init"),
+    ("scalecomm", "SCALE-COMM (PPO, SCALE-COMM init)"),
+    ("token", "SCALE-COMM, token mode"),
+)
+PAPER = {"simclr": (35.30, 2.57, 44.46), "moco": (35.10, 2.81, 43.58),
+         "swav": (35.20, 2.04, 45.56), "scalecomm": (37.20, 1.80, 41.95)}
+"""Paper Table "throughput": deliveries mean, sd, unassigned % (their world, not ours)."""
+
+
+def run_learned(act, config: WarehouseConfig, episodes: int, seed: int,
+                message_dim: int) -> list[dict]:
+    """One episode per world with ``act(obs (M, R) tensors, prev_sent, peer_valid) -> (logits
+    (M, R, A), sent (M, R, d_m))``; greedy actions; returns the per-episode KPIs."""
+    from policies.ppo import decision_mask, obs_tensors
+
+    env = BatchedWarehouseEnv(config, num_worlds=episodes, seed=seed)
+    obs = env.reset()
+    M, R = env.num_worlds, env.num_robots
+    prev_sent = torch.zeros(M, R, message_dim)
+    peer_valid = torch.zeros(M, dtype=torch.bool)
+    kpis: list[dict] = []
+    with torch.no_grad():
+        for _ in range(config.episode_steps):
+            logits, sent = act(obs_tensors(obs), prev_sent, peer_valid)
+            actions = torch.argmax(logits, dim=-1).numpy()
+            actions = np.where(decision_mask(obs, env.obs_layout), actions, env.num_actions - 1)
+            obs, _, done, info = env.step(actions)
+            kpis += [k for _, k in sorted(info["episodes"], key=lambda e: e[0])]
+            prev_sent, peer_valid = sent, torch.from_numpy(~done)
+    return kpis
+
+
+def evaluate_agent(model: AgentModel, config: WarehouseConfig, episodes: int = 20,
+                   seed: int = EVAL_SEED) -> list[dict]:
+    """KPIs of an eager :class:`AgentModel` on worlds ``seed .. seed + episodes - 1``."""
+    from policies.agent_model import peer_index
+    from policies.ppo import policy_step
+
+    peers = peer_index(3)
+    model = model.eval()
+
+    def act(obs, prev_sent, peer_valid):
+        nonlocal peers
+        if peers.shape[0] != obs["mask"].shape[1]:
+            peers = peer_index(obs["mask"].shape[1])
+        logits, _, sent = policy_step(model, obs, prev_sent, peer_valid, peers)
+        return logits, sent
+
+    return run_learned(act, config, episodes, seed, model.message_dim)
+
+
+def evaluate_policy_file(path: str | Path, config: WarehouseConfig, episodes: int = 20,
+                         seed: int = EVAL_SEED) -> list[dict]:
+    """KPIs of an exported TorchScript policy (checked against the world's layout)."""
+    from policies.agent_model import peer_index
+    from policies.export import load_policy
+
+    layout = BatchedWarehouseEnv(config, num_worlds=1).obs_layout
+    policy = load_policy(path, layout)
+    module, token = policy.module, policy.token_mode
+
+    def act(obs, prev_sent, peer_valid):
+        M, R = obs["mask"].shape[:2]
+        peers = peer_index(R)
+        P = peers.shape[1]
+        flat = {k: v.reshape(M * R, *v.shape[2:]) for k, v in obs.items()}
+        logits, m, ids = module.forward_batch(
+            flat["self"], flat["tasks"], flat["mask"], flat["scan"],
+            prev_sent[:, peers].reshape(M * R, P, -1),
+            peer_valid[:, None, None].expand(M, R, P).reshape(M * R, P))
+        sent = module.lookup(ids) if token else m
+        return logits.reshape(M, R, -1), sent.reshape(M, R, -1)
+
+    return run_learned(act, config, episodes, seed, int(policy.metadata["message_dim"]))
+
+
+def summarise_kpis(kpis: list[dict]) -> dict[str, tuple[float, float]]:
+    """KPI -> (mean, sd) over episodes."""
+    return {k: (float(np.mean([e[k] for e in kpis])), float(np.std([e[k] for e in kpis])))
+            for k in ("deliveries", "unassigned_pct", "conflicts", "collisions")}
+
+
+# --------------------------------------------------------------------------- the table
+
+
+def evaluate_runs(runs: Path, config: WarehouseConfig, episodes: int, seed: int,
+                  rows=LEARNED_ROWS) -> dict[str, dict]:
+    """row key -> {"seeds": {seed dir: [KPIs]}, "histories": {seed dir: progress rows}}."""
+    from policies.ppo import load_agent, read_csv
+
+    results = {}
+    for key, _ in rows:
+        seeds = sorted((runs / key).glob("seed*/checkpoint.pt"))
+        if not seeds:
+            continue
+        entry = {"seeds": {}, "histories": {}, "iterations": {}}
+        for ckpt in seeds:
+            model, state = load_agent(ckpt)
+            entry["seeds"][ckpt.parent.name] = evaluate_agent(model, config, episodes, seed)
+            entry["iterations"][ckpt.parent.name] = state["iteration"]
+            progress = ckpt.parent / "progress.csv"
+            if progress.is_file():
+                entry["histories"][ckpt.parent.name] = read_csv(progress)
+        results[key] = entry
+    return results
+
+
+def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> list[dict]:
+    """One dict per row: label, key, mean, sd, seed_sd, unassigned, n, paper figures."""
+    oracle = np.mean([k["deliveries"] for k in reference["oracle"]]) if "oracle" in reference \
+        else float("nan")
+    out = []
+    for key, label in REFERENCE_ROWS:
+        if key in reference:
+            s = summarise_kpis(reference[key])
+            out.append({"key": key, "label": label, "mean": s["deliveries"][0],
+                        "sd": s["deliveries"][1], "seed_sd": float("nan"),
+                        "unassigned": s["unassigned_pct"][0], "n": f"{len(reference[key])} ep",
+                        "conflicts": s["conflicts"][0]})
+    for key, label in LEARNED_ROWS:
+        if key not in learned:
+            continue
+        per_seed = learned[key]["seeds"]
+        pooled = [k for kp in per_seed.values() for k in kp]
+        s = summarise_kpis(pooled)
+        seed_means = [np.mean([k["deliveries"] for k in kp]) for kp in per_seed.values()]
+        out.append({"key": key, "label": label, "mean": s["deliveries"][0],
+                    "sd": s["deliveries"][1], "seed_sd": float(np.std(seed_means)),
+                    "unassigned": s["unassigned_pct"][0],
+                    "n": f"{len(per_seed)} seeds x {len(pooled) // max(len(per_seed), 1)} ep",
+                    "conflicts": s["conflicts"][0], "learned": True})
+    for row in out:
+        row["of_oracle"] = row["mean"] / oracle if oracle == oracle and oracle > 0 else float("nan")
+        paper = PAPER.get(row["key"])
+        row["paper"] = paper
+    return out
+
+
+def markdown(rows: list[dict], header: str = "") -> str:
+    lines = [header] if header else []
+    lines += ["| method | deliveries/ep (mean ± sd) | seed sd | unassigned % | × oracle "
+              "| conflicts/ep | runs | paper deliveries | paper unassigned % |",
+              "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        paper = r["paper"]
+        p_del = f"{paper[0]:.2f} ± {paper[1]:.2f}" if paper else ""
+        p_un = f"{paper[2]:.2f}" if paper else ""
+        seed_sd = f"{r['seed_sd']:.2f}" if r["seed_sd"] == r["seed_sd"] else ""
+        lines.append(f"| {r['label']} | {r['mean']:.2f} ± {r['sd']:.2f} | {seed_sd} | "
+                     f"{r['unassigned']:.2f} | {r['of_oracle']:.3f} | {r['conflicts']:.2f} | "
+                     f"{r['n']} | {p_del} | {p_un} |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_table(rows: list[dict], learned: dict[str, dict], path: str | Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_bar, ax_curve) = plt.subplots(1, 2, figsize=(14, 5))
+    labels = [r["label"] for r in rows]
+    y = np.arange(len(rows))
+    colors = ["#999999" if not r.get("learned") else "#1f77b4" for r in rows]
+    ax_bar.barh(y, [r["mean"] for r in rows], xerr=[r["sd"] for r in rows], color=colors)
+    ax_bar.set_yticks(y, labels, fontsize=8)
+    ax_bar.invert_yaxis()
+    ax_bar.set_xlabel("deliveries / episode (mean ± sd)")
+    ax_bar.grid(axis="x", alpha=0.3)
+    for key, label in LEARNED_ROWS:
+        hist = learned.get(key, {}).get("histories", {})
+        if not hist:
+            continue
+        n = min(len(h) for h in hist.values())
+        x = [r["global_step"] / 1e6 for r in next(iter(hist.values()))[:n]]
+        mean = np.mean([[r["charts/deliveries"] for r in h[:n]] for h in hist.values()], axis=0)
+        ax_curve.plot(x, mean, label=label)
+    ref = {r["key"]: r["mean"] for r in rows if not r.get("learned")}
+    for key in ("greedy", "oracle"):
+        if key in ref:
+            ax_curve.axhline(ref[key], ls="--", lw=0.8, color="k" if key == "oracle" else "gray",
+                             label=f"{key} (held-out)")
+    ax_curve.set_xlabel("env steps (M)")
+    ax_curve.set_ylabel("training deliveries / episode (sampled actions, mean over seeds)")
+    ax_curve.grid(alpha=0.3)
+    ax_curve.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def reference_kpis(config: WarehouseConfig, episodes: int, seed: int,
+                   cache: Path | None = None) -> dict[str, list[dict]]:
+    """Per-episode KPIs of random / greedy / auction / oracle (sim_world.evaluate.run_episodes),
+    cached in ``cache`` (JSON keyed by the settings) when given."""
+    key = f"{config.layout}/{config.episode_steps}/{episodes}/{seed}"
+    if cache is not None and cache.is_file():
+        stored = json.loads(cache.read_text())
+        if stored.get("key") == key:
+            return stored["kpis"]
+    kpis = {name: run_episodes(name, config, episodes, seed)[0] for name, _ in REFERENCE_ROWS}
+    if cache is not None:
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        cache.write_text(json.dumps({"key": key, "kpis": kpis}))
+    return kpis
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``scalecomm eval`` / ``python -m policies.evaluate_policy``."""
+    parser = argparse.ArgumentParser(prog="scalecomm eval", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs", help="directory of PPO runs <row>/seed<N>/checkpoint.pt")
+    parser.add_argument("--policy", action="append", default=[],
+                        help="evaluate a TorchScript policy file (repeatable)")
+    parser.add_argument("--layout", default="small")
+    parser.add_argument("--steps", type=int, default=300, help="decision steps per episode")
+    parser.add_argument("--episodes", type=int, default=20, help="held-out episodes per policy")
+    parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first held-out world seed")
+    parser.add_argument("--out", help="write <out>.md, <out>.json and <out>.png")
+    parser.add_argument("--no-reference", action="store_true", help="skip random..oracle rows")
+    args = parser.parse_args(argv)
+    if not args.runs and not args.policy:
+        parser.error("give --runs DIR and/or --policy FILE")
+    config = WarehouseConfig(layout=args.layout, episode_steps=args.steps)
+    from policies.export import PolicyFileError
+
+    for path in args.policy:
+        try:
+            s = summarise_kpis(evaluate_policy_file(path, config, args.episodes, args.seed))
+        except PolicyFileError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        print(f"{path}: deliveries {s['deliveries'][0]:.2f} ± {s['deliveries'][1]:.2f}, "
+              f"unassigned {s['unassigned_pct'][0]:.2f} %, conflicts {s['conflicts'][0]:.2f} "
+              f"({args.episodes} episodes, seeds {args.seed}+)")
+    if not args.runs:
+        return 0
+    cache = Path(args.runs) / "reference_kpis.json"
+    reference = {} if args.no_reference else reference_kpis(config, args.episodes, args.seed,
+                                                              cache)
+    learned = evaluate_runs(Path(args.runs), config, args.episodes, args.seed)
+    rows = table_rows(reference, learned)
+    command = "python -m policies.evaluate_policy " + " ".join(
+        sys.argv[1:] if argv is None else argv)
+    text = markdown(rows, f"`{command}` ({args.layout}, {args.steps}-step episodes, held-out "
+                          f"world seeds {args.seed}..{args.seed + args.episodes - 1})\n")
+    print(text)
+    if args.out:
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.with_suffix(".md").write_text(text)
+        out.with_suffix(".json").write_text(json.dumps(
+            {"command": command, "rows": rows,
+             "iterations": {k: v["iterations"] for k, v in learned.items()}}, indent=1))
+        plot_table(rows, learned, out.with_suffix(".png"))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

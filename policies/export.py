@@ -1,0 +1,227 @@
+"""TorchScript export of a trained policy, with its metadata, and the checked loader.
+
+A policy file is one ``torch.jit.save`` archive of :class:`ExportedPolicy`:
+
+* ``forward(self, tasks, mask, scan, peer_messages, peer_mask)`` for ONE agent: self (n_self,),
+  tasks (K, n_task), mask (K,), scan (bins,), the peers' messages of the previous step (P, d_m)
+  and their mask (P,) (True / nonzero = present and fresh; P may be 0) -> (action logits (K + 1,),
+  own message (d_m,), prototype id (int64 scalar tensor)). Invalid slots have logit -inf; the
+  greedy action is the argmax, K = skip.
+* ``forward_batch`` the same with a leading batch axis (peer_messages (B, P, d_m)).
+* ``lookup(ids)`` codebook rows of prototype ids: what a receiver feeds as ``peer_messages`` in
+  token mode. In continuous mode the peers' messages themselves are fed.
+
+The own message returned is always the unit vector m = normalize(W_m z); a sender in token mode
+transmits only the prototype id.
+
+Metadata in ``_extra_files``:
+
+* ``layout.json``: :meth:`sim_world.obs_layout.ObservationLayout.to_dict` of the training world;
+* ``metadata.json``: format, layout version, K (num_candidates), num_actions, skip_action,
+  scan_beams, scan_bins, n_self, n_task, message_dim, comm_mode, num_prototypes, the codebook
+  (P x d_m list), training_command, git_revision, torch_version, created (UTC ISO time) and
+  whatever ``extra`` the exporter passed (init, iterations, ...).
+
+:func:`load_policy` refuses a missing or corrupt file (:class:`PolicyFileError`) and a file
+whose layout differs from the world's (:class:`PolicyLayoutError`, naming what differs).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import datetime as _dt
+import json
+import subprocess
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
+
+import torch
+from torch import Tensor, nn
+
+from policies.agent_model import AgentModel
+from sim_world.obs_layout import ObservationLayout
+
+POLICY_FORMAT = "scalecomm-policy/1"
+EXTRA_FILES = ("layout.json", "metadata.json")
+DEFAULT_POLICY = Path(__file__).resolve().parent / "default_policy" / "scalecomm_small.pt"
+"""The shipped policy the agent node loads when none is named."""
+
+
+class PolicyFileError(ValueError):
+    """A policy file is missing, unreadable, corrupt or lacks its metadata."""
+
+
+class PolicyLayoutError(PolicyFileError):
+    """A policy file was trained for another observation layout than the world's."""
+
+
+class ExportedPolicy(nn.Module):
+    """The deployable policy: observation + peers' messages -> logits, message, prototype id."""
+
+    def __init__(self, model: AgentModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, own: Tensor, tasks: Tensor, mask: Tensor, scan: Tensor,
+                peer_messages: Tensor, peer_mask: Tensor
+                ) -> Tuple[Tensor, Tensor, Tensor]:  # noqa: UP006
+        logits, message, ids = self.forward_batch(
+            own.unsqueeze(0), tasks.unsqueeze(0), mask.unsqueeze(0), scan.unsqueeze(0),
+            peer_messages.unsqueeze(0), peer_mask.unsqueeze(0))
+        return logits[0], message[0], ids[0]
+
+    @torch.jit.export
+    def forward_batch(self, own: Tensor, tasks: Tensor, mask: Tensor, scan: Tensor,
+                      peer_messages: Tensor, peer_mask: Tensor
+                      ) -> Tuple[Tensor, Tensor, Tensor]:  # noqa: UP006
+        """Batched: (B, ...) observations, (B, P, d_m) messages, (B, P) mask."""
+        valid = mask > 0
+        tasks = tasks.float()
+        z = self.model.encode(own, tasks, mask, scan)
+        m = self.model.message(z)
+        present = peer_mask > 0
+        logits, _ = self.model.heads(z, m, tasks, valid, peer_messages.float(), present)
+        return logits, m, self.model.prototype_id(m)
+
+    @torch.jit.export
+    def lookup(self, ids: Tensor) -> Tensor:
+        """Codebook rows (..., d_m) of prototype ids (token mode: what a receiver reconstructs)."""
+        return self.model.lookup(ids)
+
+
+def git_revision(cwd: str | Path | None = None) -> str:
+    """``git rev-parse HEAD`` (+ "-dirty" when tracked files changed), or "unknown"."""
+    cwd = cwd or Path(__file__).resolve().parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=cwd, capture_output=True,
+                             text=True, timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=cwd, capture_output=True, text=True, timeout=10).stdout.strip()
+        return rev + ("-dirty" if dirty else "")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+def policy_metadata(model: AgentModel, layout: ObservationLayout, command: str = "",
+                    extra: dict | None = None) -> dict:
+    codebook = model.codebook.detach().cpu()
+    return {
+        "format": POLICY_FORMAT,
+        "layout_version": layout.version,
+        "num_candidates": layout.num_candidates,
+        "num_actions": layout.num_actions,
+        "skip_action": layout.skip_action,
+        "scan_beams": layout.scan_beams,
+        "scan_bins": layout.scan_bins,
+        "n_self": layout.n_self,
+        "n_task": layout.n_task,
+        "message_dim": model.message_dim,
+        "comm_mode": model.comm,
+        "num_prototypes": int(codebook.shape[0]),
+        "codebook": codebook.tolist(),
+        "training_command": command,
+        "git_revision": git_revision(),
+        "torch_version": torch.__version__,
+        "created": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        **(extra or {}),
+    }
+
+
+def export_policy(model: AgentModel, path: str | Path, layout: ObservationLayout | None = None,
+                  command: str = "", extra: dict | None = None) -> Path:
+    """Script ``model`` (a CPU copy in eval mode) and save it with its metadata to ``path``."""
+    layout = layout or model_layout(model)
+    eager = copy.deepcopy(model).cpu().eval()
+    for p in eager.parameters():
+        p.requires_grad_(False)
+    with _quiet_jit():
+        scripted = torch.jit.script(ExportedPolicy(eager))
+    meta = policy_metadata(eager, layout, command, extra)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    files = {"layout.json": json.dumps(layout.to_dict()), "metadata.json": json.dumps(meta)}
+    with _quiet_jit():
+        torch.jit.save(scripted, str(path), _extra_files=files)
+    return path
+
+
+@contextlib.contextmanager
+def _quiet_jit():
+    """TorchScript is deprecated in favour of torch.export, but it is what a node can load without
+    Python source or a compiler; silence the per-call DeprecationWarning."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", category=DeprecationWarning, module=r"torch\.jit")
+        yield
+
+
+def model_layout(model: AgentModel) -> ObservationLayout:
+    """The layout a model was built for (kept on the model by :func:`attach_layout`)."""
+    layout = getattr(model, "obs_layout", None)
+    if layout is None:
+        raise ValueError("pass the ObservationLayout: the model does not record one")
+    return layout
+
+
+def attach_layout(model: AgentModel, layout: ObservationLayout) -> AgentModel:
+    """Remember the layout on the (eager) model so that exporting needs no extra argument."""
+    object.__setattr__(model, "obs_layout", layout)
+    return model
+
+
+@dataclass
+class LoadedPolicy:
+    """A checked policy file: the TorchScript module, its layout and metadata."""
+
+    module: torch.jit.ScriptModule
+    layout: ObservationLayout
+    metadata: dict
+    path: Path
+
+    @property
+    def token_mode(self) -> bool:
+        return self.metadata.get("comm_mode") == "token"
+
+    @property
+    def codebook(self) -> Tensor:
+        return torch.tensor(self.metadata["codebook"], dtype=torch.float32)
+
+
+def load_policy(path: str | Path | None = None,
+                expected_layout: ObservationLayout | dict | None = None) -> LoadedPolicy:
+    """Load a policy file (default: the shipped one) and check it against the world's layout.
+
+    Raises:
+        PolicyFileError: the file is missing, unreadable, corrupt or lacks its metadata.
+        PolicyLayoutError: its layout differs from ``expected_layout`` (message lists what).
+    """
+    path = Path(path) if path is not None else DEFAULT_POLICY
+    if not path.is_file():
+        raise PolicyFileError(f"{path}: no such policy file")
+    files = {name: "" for name in EXTRA_FILES}
+    try:
+        with _quiet_jit():
+            module = torch.jit.load(str(path), map_location="cpu", _extra_files=files)
+    except Exception as err:  # torch raises RuntimeError / ValueError / zipfile errors
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        raise PolicyFileError(f"{path}: not a readable TorchScript policy file ({first})") from err
+    try:
+        layout_dict = json.loads(files["layout.json"])
+        metadata = json.loads(files["metadata.json"])
+        layout = ObservationLayout.from_dict(layout_dict)
+    except (ValueError, TypeError, KeyError) as err:
+        raise PolicyFileError(f"{path}: policy metadata missing or corrupt ({err})") from err
+    if metadata.get("format") != POLICY_FORMAT:
+        raise PolicyFileError(f"{path}: format {metadata.get('format')!r}, expected "
+                              f"{POLICY_FORMAT!r}")
+    if expected_layout is not None:
+        world = (expected_layout if isinstance(expected_layout, ObservationLayout)
+                 else ObservationLayout.from_dict(expected_layout))
+        diff = world.differences(layout_dict)
+        if diff:
+            raise PolicyLayoutError(f"{path} was trained for another observation layout: "
+                                    + "; ".join(diff))
+    module.eval()
+    return LoadedPolicy(module, layout, metadata, path)

@@ -1,0 +1,103 @@
+"""The TorchScript policy file: same outputs as the eager model, metadata, and refusals."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from policies.agent_model import AgentConfig, AgentModel
+from policies.export import (
+    DEFAULT_POLICY,
+    PolicyFileError,
+    PolicyLayoutError,
+    export_policy,
+    load_policy,
+)
+from sim_world import Warehouse, WarehouseConfig
+
+LAYOUT = Warehouse(WarehouseConfig(layout="small")).obs_layout
+
+
+def _inputs(b=5, p=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    mask = (torch.rand(b, LAYOUT.num_candidates, generator=g) > 0.5).to(torch.int8)
+    return (torch.rand(b, LAYOUT.n_self, generator=g),
+            torch.rand(b, LAYOUT.num_candidates, LAYOUT.n_task, generator=g) * mask[..., None],
+            mask, torch.rand(b, LAYOUT.scan_bins, generator=g),
+            torch.nn.functional.normalize(torch.randn(b, p, 32, generator=g), dim=-1),
+            torch.rand(b, p, generator=g) > 0.3)
+
+
+@pytest.mark.parametrize("comm", ["continuous", "token", "off"])
+def test_exported_module_equals_the_eager_model(tmp_path, comm):
+    torch.manual_seed(0)
+    model = AgentModel(LAYOUT, AgentConfig(comm=comm)).eval()
+    path = export_policy(model, tmp_path / "p.pt", LAYOUT, command="pytest")
+    policy = load_policy(path, LAYOUT)
+    x = _inputs()
+    with torch.no_grad():
+        logits, _, _, ids, z = model(*x)
+        message = model.message(z)
+        b_logits, b_msg, b_ids = policy.module.forward_batch(*x)
+        assert torch.equal(b_logits, logits)
+        assert torch.allclose(b_msg, message) and torch.equal(b_ids, ids)
+        for row in range(len(x[0])):
+            s_logits, s_msg, s_id = policy.module(*(t[row] for t in x))
+            assert torch.allclose(s_logits, logits[row], atol=1e-6, equal_nan=True)
+            assert torch.isneginf(s_logits[:-1][x[2][row] == 0]).all()
+            assert torch.allclose(s_msg, message[row], atol=1e-6) and int(s_id) == int(ids[row])
+        assert torch.equal(policy.module.lookup(ids), model.codebook[ids])
+        one = tuple(t[0] for t in x[:4])  # no peers at all (P = 0)
+        s_logits, _, _ = policy.module(*one, torch.zeros(0, 32), torch.zeros(0, dtype=torch.bool))
+        assert torch.isfinite(s_logits[-1])
+    meta = policy.metadata
+    assert meta["num_candidates"] == LAYOUT.num_candidates
+    assert meta["scan_beams"] == LAYOUT.scan_beams and meta["scan_bins"] == LAYOUT.scan_bins
+    assert meta["message_dim"] == 32 and meta["comm_mode"] == comm
+    assert torch.allclose(policy.codebook, model.codebook)
+    assert meta["training_command"] == "pytest" and meta["git_revision"]
+    assert policy.layout == LAYOUT
+
+
+def test_layout_mismatch_is_refused_naming_the_difference(tmp_path):
+    model = AgentModel(LAYOUT, AgentConfig()).eval()
+    path = export_policy(model, tmp_path / "p.pt", LAYOUT)
+    other = dataclasses.replace(LAYOUT, age_scale=LAYOUT.age_scale * 2)
+    with pytest.raises(PolicyLayoutError, match="age_scale"):
+        load_policy(path, other)
+    with pytest.raises(PolicyLayoutError, match="version"):
+        load_policy(path, dict(LAYOUT.to_dict(), version="scalecomm-obs/0"))
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_missing_and_corrupt_files_are_refused_with_one_line(tmp_path):
+    with pytest.raises(PolicyFileError, match="no such policy file"):
+        load_policy(tmp_path / "absent.pt", LAYOUT)
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a zip archive at all")
+    with pytest.raises(PolicyFileError, match="not a readable TorchScript") as err:
+        load_policy(junk, LAYOUT)
+    assert "\n" not in str(err.value)
+    model = AgentModel(LAYOUT, AgentConfig()).eval()
+    good = export_policy(model, tmp_path / "p.pt", LAYOUT).read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good[: len(good) // 2])
+    with pytest.raises(PolicyFileError):
+        load_policy(truncated, LAYOUT)
+    bare = tmp_path / "bare.pt"
+    torch.jit.save(torch.jit.script(torch.nn.Linear(2, 2)), str(bare))
+    with pytest.raises(PolicyFileError, match="metadata"):
+        load_policy(bare, LAYOUT)
+
+
+@pytest.mark.skipif(not DEFAULT_POLICY.is_file(), reason="no shipped policy yet")
+def test_shipped_policy_matches_the_world_and_is_small():
+    policy = load_policy(None, LAYOUT)
+    assert DEFAULT_POLICY.stat().st_size < 5 * 1024 * 1024
+    assert policy.metadata["training_command"]
+    x = _inputs(b=1)
+    logits, message, _ = policy.module(*(t[0] for t in x))
+    assert logits.shape == (LAYOUT.num_actions,)
+    assert torch.allclose(message.norm(), torch.tensor(1.0), atol=1e-5)

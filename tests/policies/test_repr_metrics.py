@@ -1,0 +1,84 @@
+"""Representation metrics on inputs with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+from ssl_synthetic import synthetic_buffer
+
+from policies import repr_metrics as R
+from policies.augment import AugmentConfig
+from policies.encoder import MessageEncoder
+
+
+def test_nmi_known_values():
+    a = np.array([0, 0, 1, 1, 2, 2])
+    assert R.nmi(a, a) == pytest.approx(1.0)
+    assert R.nmi(a, (a + 1) % 3 + 10) == pytest.approx(1.0)  # relabelling does not matter
+    rng = np.random.default_rng(0)
+    assert R.nmi(rng.integers(0, 5, 20000), rng.integers(0, 5, 20000)) < 0.01
+    assert R.nmi(np.zeros(4), np.zeros(4)) == 1.0
+    assert R.nmi(np.zeros(4), np.array([0, 1, 0, 1])) == 0.0
+    # hand-computed: A = [0,0,1,1], B = [0,0,0,1]: I = 0.2158, H(A) = 0.6931, H(B) = 0.5623
+    assert R.nmi([0, 0, 1, 1], [0, 0, 0, 1]) == pytest.approx(0.3437, abs=1e-3)
+
+
+def test_retrieval_identical_views_is_one_and_shuffled_is_low():
+    m = F.normalize(torch.randn(300, 16), dim=1)
+    assert R.retrieval_at_1(m, m) == 1.0
+    assert R.retrieval_at_1(m, m[torch.randperm(300)]) < 0.05
+
+
+def test_temporal_at_1_on_smooth_and_random_trajectories():
+    steps, agents = 30, 3
+    t = torch.arange(steps, dtype=torch.float32)
+    rows = []
+    episode, step, agent = [], [], []
+    for a in range(agents):
+        angle = 0.05 * t + 2.0 * a
+        rows.append(torch.stack([torch.cos(angle), torch.sin(angle), torch.full_like(t, a)], 1))
+        episode += [0] * steps
+        step += list(range(steps))
+        agent += [a] * steps
+    smooth = F.normalize(torch.cat(rows), dim=1)
+    ids = np.array(episode), np.array(step), np.array(agent)
+    assert R.temporal_at_1(smooth, *ids) == 1.0
+    noise = F.normalize(torch.randn(steps * agents, 16), dim=1)
+    assert R.temporal_at_1(noise, *ids) < 0.2
+
+
+def test_kmeans_recovers_separated_clusters():
+    g = torch.Generator().manual_seed(0)
+    centres = torch.eye(4) * 10
+    labels = torch.arange(4).repeat(50)
+    x = centres[labels] + 0.1 * torch.randn(200, 4, generator=g)
+    found, c = R.kmeans(x, 4, seed=0)
+    assert c.shape == (4, 4)
+    assert R.nmi(found, labels.numpy()) == pytest.approx(1.0)
+
+
+def test_linear_probe_separable_and_chance():
+    g = torch.Generator().manual_seed(0)
+    y = torch.arange(3).repeat(100)
+    x = torch.randn(300, 5, generator=g) + 5 * F.one_hot(y, 5).float()
+    assert R.linear_probe_accuracy(x[:200], y[:200].numpy(), x[200:], y[200:].numpy()) == 1.0
+    noise = torch.randn(300, 5, generator=g)
+    acc = R.linear_probe_accuracy(noise[:200], y[:200].numpy(), noise[200:], y[200:].numpy())
+    assert acc < 0.6
+
+
+def test_split_by_episode():
+    episode = np.repeat(np.arange(10), 3)
+    train, test = R.split_by_episode(episode, 0.7)
+    assert set(episode[train]) == set(range(7)) and set(episode[test]) == {7, 8, 9}
+
+
+def test_evaluate_returns_every_metric_in_range():
+    buf = synthetic_buffer(episodes=3, steps=10)
+    model = MessageEncoder(buf.layout)
+    for protos in (None, F.normalize(torch.randn(16, 32), dim=1)):
+        out = R.evaluate(model, buf, AugmentConfig(), protos, num_clusters=4)
+        assert set(out) == set(R.METRICS)
+        assert all(0.0 <= v <= 1.0 for v in out.values()), out
