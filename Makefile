@@ -41,8 +41,20 @@ test: setup
 	$(PY) -m ruff check .
 	$(PY) -m pytest -q tests
 
+# Speed benchmarks (figures -> BENCHMARKS.md). The two tables below take an hour or more each.
 bench: setup
 	$(PY) bench/sim_speed.py
+	$(PY) bench/ssl_runtime.py
+	$(PY) bench/ppo_speed.py
+	$(PY) bench/ros_loop.py
+
+# The paper's representation table on our world (Phase I, 3 seeds, paper settings).
+bench-repr: setup
+	$(PY) bench/ssl_table.py
+
+# The throughput table (Phase II, every row x 3 training seeds x 20 held-out episodes).
+bench-ppo: setup
+	$(PY) bench/ppo_table.py --ssl-dir runs/ssl --runs runs/ppo_table --train-ssl
 
 lint: setup
 	$(PY) -m ruff check .
