@@ -22,8 +22,9 @@ Paper, "Attention-Based Message Aggregation" and Algorithm 1 Phase II, for one a
     up the codebook row c_p (the codebook ships in the policy file);
   - ``off``: no messages at all (the no-communication ablation), ``h = [z ; c]``;
 * ``h = [z ; c ; c_m ; has_peers]``;
-* actor over K + 1 actions: a slot scorer ``s_k = w^T relu(A h + E tau_k)`` for the K slots and a
-  skip score from ``relu(A h)``; masked slots get logit ``-inf`` (skip is always valid). The
+* actor over K + 1 actions: a slot scorer ``s_k = w^T relu(A h + E tau_k) + b_k`` for the K slots
+  (``b_k`` the optional slot prior: slots are sorted by distance, so ``b`` can say "nearest first")
+  and a skip score from ``relu(A h)``; masked slots get logit ``-inf`` (skip is always valid). The
   optional task-bias scorer B adds ``beta * B(z, tasks)`` to the slot logits. B is the
   proto-affinity: the soft prototype assignment ``q = softmax_p(m . c_p / t)`` of the agent's
   message selects a learned task preference ``U q`` that is scored against each slot,
@@ -69,6 +70,10 @@ class AgentConfig:
     """Width of the attended message context c_m."""
     hidden_dim: int = 128
     """Width of the actor's slot scorer and of the critic's hidden layer."""
+    slot_prior: bool = True
+    """Learned per-slot logit bias. Slots come sorted by path distance to the pickup (the world's
+    candidate order), so this lets the policy express "nearest first" with K numbers instead of
+    having to learn it from the distance feature; False: slot-order-equivariant actor."""
     task_bias: bool = True
     """Add beta * B(z, tasks) (proto-affinity) to the slot logits."""
     task_bias_beta: float = 1.0
@@ -139,6 +144,7 @@ class AgentModel(nn.Module):
         self.actor_slot = nn.Linear(self.n_task, cfg.hidden_dim, bias=False)
         self.actor_out = nn.Linear(cfg.hidden_dim, 1)
         self.actor_skip = nn.Linear(cfg.hidden_dim, 1)
+        self.slot_prior = nn.Parameter(torch.zeros(self.num_slots), requires_grad=cfg.slot_prior)
         # task-bias scorer B (proto-affinity)
         self.bias_pref = nn.Linear(self.codebook.shape[0], cfg.task_bias_dim, bias=False)
         self.bias_task = nn.Sequential(nn.Linear(self.n_task, cfg.task_bias_dim), nn.ReLU(),
@@ -207,7 +213,7 @@ class AgentModel(nn.Module):
         h = torch.cat(parts, dim=-1)
         a = self.actor_h(h)
         slot_hidden = torch.relu(a.unsqueeze(1) + self.actor_slot(tasks))
-        slot_logits = self.actor_out(slot_hidden).squeeze(-1)
+        slot_logits = self.actor_out(slot_hidden).squeeze(-1) + self.slot_prior
         if self.use_task_bias:
             slot_logits = slot_logits + self.task_bias_beta * self.task_bias(m, tasks)
         skip = self.actor_skip(torch.relu(a))

@@ -225,3 +225,33 @@ def load_policy(path: str | Path | None = None,
                                     + "; ".join(diff))
     module.eval()
     return LoadedPolicy(module, layout, metadata, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m policies.export --ckpt RUN/checkpoint.pt --out FILE.pt``: export a PPO run."""
+    import argparse
+    import sys
+
+    from policies.ppo import export_run, load_checkpoint, state_from_checkpoint
+
+    parser = argparse.ArgumentParser(prog="scalecomm export", description=main.__doc__)
+    parser.add_argument("--ckpt", required=True, help="PPO checkpoint (policies.ppo output)")
+    parser.add_argument("--out", required=True, help="TorchScript policy file to write")
+    parser.add_argument("--command", help="training command to record (default: the run's)")
+    args = parser.parse_args(argv)
+    try:
+        state = state_from_checkpoint(load_checkpoint(args.ckpt))
+    except (ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.command:
+        state.command = args.command
+    path = export_run(state, args.out)
+    policy = load_policy(path, state.layout)
+    print(f"{path}: {path.stat().st_size / 1024:.0f} KiB, {policy.metadata['comm_mode']}, "
+          f"iteration {state.iteration}, layout {policy.layout.version}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

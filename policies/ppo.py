@@ -719,13 +719,25 @@ def train(cfg: PPOConfig, out: str | Path | None = None, resume: bool = False,
     if out is not None and state.history:
         plot_curves(state.history, out / "learning_curves.png",
                     f"PPO {cfg.init} ({cfg.model.comm})")
-        from policies.export import export_policy
-
-        export_policy(state.model, out / "policy.pt", state.layout, command=state.command,
-                      extra={"init": cfg.init, "iterations": state.iteration,
-                             "global_step": state.global_step,
-                             "codebook_source": state.init_info.get("codebook_source", "")})
+        try:
+            export_run(state, out / "policy.pt")
+        except RuntimeError as err:  # e.g. TorchScript finds the source edited since start-up
+            first = str(err).strip().splitlines()[0] if str(err).strip() else "RuntimeError"
+            print(f"warning: export failed ({first}); the checkpoint is saved, export it with "
+                  f"python -m policies.export --ckpt {out / 'checkpoint.pt'} --out "
+                  f"{out / 'policy.pt'}", file=sys.stderr)
     return state
+
+
+def export_run(state: TrainState, path: str | Path) -> Path:
+    """TorchScript policy file of a run's current model, with the run's metadata."""
+    from policies.export import export_policy
+
+    cfg = state.cfg
+    return export_policy(state.model, path, state.layout, command=state.command,
+                         extra={"init": cfg.init, "iterations": state.iteration,
+                                "global_step": state.global_step,
+                                "codebook_source": state.init_info.get("codebook_source", "")})
 
 
 def _progress(cfg: PPOConfig, start: int):

@@ -34,7 +34,7 @@ from policies.ssl_losses import linear_cka
 METRICS = ("R@1", "Temp@1", "ProtoNMI", "ProbeAcc", "CKA(m,z)")
 
 
-def _nearest(query: Tensor, gallery: Tensor, exclude_self: bool, chunk: int = 2048) -> Tensor:
+def nearest(query: Tensor, gallery: Tensor, exclude_self: bool, chunk: int = 2048) -> Tensor:
     """Index of the most similar gallery row for every query row (dot products, chunked)."""
     out = []
     for start in range(0, query.shape[0], chunk):
@@ -48,7 +48,7 @@ def _nearest(query: Tensor, gallery: Tensor, exclude_self: bool, chunk: int = 20
 
 def retrieval_at_1(query: Tensor, gallery: Tensor) -> float:
     """Fraction of i with argmax_j sim(query_i, gallery_j) == i (row i of both is one sample)."""
-    hits = _nearest(query, gallery, exclude_self=False) == torch.arange(query.shape[0])
+    hits = nearest(query, gallery, exclude_self=False) == torch.arange(query.shape[0])
     return float(hits.float().mean())
 
 
@@ -56,7 +56,7 @@ def temporal_at_1(
     messages: Tensor, episode: np.ndarray, step: np.ndarray, agent: np.ndarray
 ) -> float:
     """Fraction of rows whose nearest other message is the same agent at t +- 1 (same episode)."""
-    nn_idx = _nearest(messages, messages, exclude_self=True).numpy()
+    nn_idx = nearest(messages, messages, exclude_self=True).numpy()
     episode, step, agent = (np.asarray(a, dtype=np.int64) for a in (episode, step, agent))
     hit = (
         (episode[nn_idx] == episode)

@@ -112,7 +112,8 @@ class AgentNode(Node):
         self.decisions = 0
         self.last_scan: LaserScan | None = None
         self.discovery_timer = self.create_timer(0.05, self.discover)
-        self.wait_timer = self.create_timer(0.005, self.try_act)
+        if p["mode"] == "lockstep":  # realtime never waits, so it needs no polling
+            self.wait_timer = self.create_timer(0.005, self.try_act)
 
     # ---------------------------------------------------------------- start-up
     def discover(self) -> None:
