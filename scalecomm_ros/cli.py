@@ -29,6 +29,7 @@ VERBS: dict[str, tuple[str, str]] = {
     "ssl": ("policies.ssl", "Phase I self-supervised message learning (scalecomm/simclr/...)"),
     "eval-repr": ("policies.eval_repr", "the representation-metrics table over methods/seeds"),
     "ppo": ("policies.ppo", "Phase II PPO fine-tuning with communication"),
+    "eval": ("policies.evaluate_policy", "held-out throughput of policies: the throughput table"),
     "record": (
         "scalecomm_ros.recorder",
         "record topics to an MCAP file in the rosbag2 layout (like ros2 bag record)",
