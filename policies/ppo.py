@@ -627,7 +627,10 @@ def state_from_checkpoint(ckpt: dict, cfg_overrides: dict | None = None) -> Trai
         data = {**data, **cfg_overrides}
     cfg = config_from_dict(PPOConfig, data)
     layout = ObservationLayout.from_dict(ckpt["layout"])
-    sd = ckpt["learner_state"]
+    sd = dict(ckpt["learner_state"])
+    if "agent.slot_prior" not in sd:  # checkpoints from before the slot prior existed
+        cfg.model.slot_prior = False
+        sd["agent.slot_prior"] = torch.zeros(layout.num_candidates)
     model = AgentModel(layout, cfg.model, codebook=sd["agent.codebook"])
     if cfg.freeze_encoder:
         for p in list(model.encoder.parameters()) + list(model.message_head.parameters()):
