@@ -48,10 +48,17 @@ PAPER = {"simclr": (35.30, 2.57, 44.46), "moco": (35.10, 2.81, 43.58),
 
 
 def run_learned(act, config: WarehouseConfig, episodes: int, seed: int,
-                message_dim: int) -> list[dict]:
+                message_dim: int, sample: bool = False) -> list[dict]:
     """One episode per world with ``act(obs (M, R) tensors, prev_sent, peer_valid) -> (logits
-    (M, R, A), sent (M, R, d_m))``; greedy actions; returns the per-episode KPIs."""
+    (M, R, A), sent (M, R, d_m))``; returns the per-episode KPIs.
+
+    Actions: the argmax of the logits, or with ``sample`` a draw from the policy (generator
+    seeded with ``seed``, so the result is reproducible).
+    """
+    from policies.agent_model import sample_actions
     from policies.ppo import decision_mask, obs_tensors
+
+    generator = torch.Generator().manual_seed(seed)
 
     env = BatchedWarehouseEnv(config, num_worlds=episodes, seed=seed)
     obs = env.reset()
@@ -62,7 +69,10 @@ def run_learned(act, config: WarehouseConfig, episodes: int, seed: int,
     with torch.no_grad():
         for _ in range(config.episode_steps):
             logits, sent = act(obs_tensors(obs), prev_sent, peer_valid)
-            actions = torch.argmax(logits, dim=-1).numpy()
+            if sample:
+                actions = sample_actions(logits, generator).numpy()
+            else:
+                actions = torch.argmax(logits, dim=-1).numpy()
             actions = np.where(decision_mask(obs, env.obs_layout), actions, env.num_actions - 1)
             obs, _, done, info = env.step(actions)
             kpis += [k for _, k in sorted(info["episodes"], key=lambda e: e[0])]
@@ -71,7 +81,7 @@ def run_learned(act, config: WarehouseConfig, episodes: int, seed: int,
 
 
 def evaluate_agent(model: AgentModel, config: WarehouseConfig, episodes: int = 20,
-                   seed: int = EVAL_SEED) -> list[dict]:
+                   seed: int = EVAL_SEED, sample: bool = False) -> list[dict]:
     """KPIs of an eager :class:`AgentModel` on worlds ``seed .. seed + episodes - 1``."""
     from policies.agent_model import peer_index
     from policies.ppo import policy_step
@@ -86,18 +96,24 @@ def evaluate_agent(model: AgentModel, config: WarehouseConfig, episodes: int = 2
         logits, _, sent = policy_step(model, obs, prev_sent, peer_valid, peers)
         return logits, sent
 
-    return run_learned(act, config, episodes, seed, model.message_dim)
+    return run_learned(act, config, episodes, seed, model.message_dim, sample)
 
 
 def evaluate_policy_file(path: str | Path, config: WarehouseConfig, episodes: int = 20,
-                         seed: int = EVAL_SEED) -> list[dict]:
-    """KPIs of an exported TorchScript policy (checked against the world's layout)."""
+                         seed: int = EVAL_SEED, sample: bool = False,
+                         token: bool | None = None) -> list[dict]:
+    """KPIs of an exported TorchScript policy (checked against the world's layout).
+
+    ``token``: receivers get codebook rows of the senders' prototype ids (True) or the messages
+    themselves (False); None follows the mode the policy was trained in.
+    """
     from policies.agent_model import peer_index
     from policies.export import load_policy
 
     layout = BatchedWarehouseEnv(config, num_worlds=1).obs_layout
     policy = load_policy(path, layout)
-    module, token = policy.module, policy.token_mode
+    module = policy.module
+    token = policy.token_mode if token is None else token
 
     def act(obs, prev_sent, peer_valid):
         M, R = obs["mask"].shape[:2]
@@ -111,7 +127,7 @@ def evaluate_policy_file(path: str | Path, config: WarehouseConfig, episodes: in
         sent = module.lookup(ids) if token else m
         return logits.reshape(M, R, -1), sent.reshape(M, R, -1)
 
-    return run_learned(act, config, episodes, seed, int(policy.metadata["message_dim"]))
+    return run_learned(act, config, episodes, seed, int(policy.metadata["message_dim"]), sample)
 
 
 def summarise_kpis(kpis: list[dict]) -> dict[str, tuple[float, float]]:
@@ -124,7 +140,7 @@ def summarise_kpis(kpis: list[dict]) -> dict[str, tuple[float, float]]:
 
 
 def evaluate_runs(runs: Path, config: WarehouseConfig, episodes: int, seed: int,
-                  rows=LEARNED_ROWS) -> dict[str, dict]:
+                  sample: bool = False, rows=LEARNED_ROWS) -> dict[str, dict]:
     """row key -> {"seeds": {seed dir: [KPIs]}, "histories": {seed dir: progress rows}}."""
     from policies.ppo import load_agent, read_csv
 
@@ -136,7 +152,8 @@ def evaluate_runs(runs: Path, config: WarehouseConfig, episodes: int, seed: int,
         entry = {"seeds": {}, "histories": {}, "iterations": {}}
         for ckpt in seeds:
             model, state = load_agent(ckpt)
-            entry["seeds"][ckpt.parent.name] = evaluate_agent(model, config, episodes, seed)
+            entry["seeds"][ckpt.parent.name] = evaluate_agent(model, config, episodes, seed,
+                                                              sample)
             entry["iterations"][ckpt.parent.name] = state["iteration"]
             progress = ckpt.parent / "progress.csv"
             if progress.is_file():
@@ -168,7 +185,9 @@ def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> li
                     "sd": s["deliveries"][1], "seed_sd": float(np.std(seed_means)),
                     "unassigned": s["unassigned_pct"][0],
                     "n": f"{len(per_seed)} seeds x {len(pooled) // max(len(per_seed), 1)} ep",
-                    "conflicts": s["conflicts"][0], "learned": True})
+                    "conflicts": s["conflicts"][0], "learned": True,
+                    "seed_means": {k: float(v) for k, v in zip(per_seed, seed_means,
+                                                                strict=True)}})
     for row in out:
         row["of_oracle"] = row["mean"] / oracle if oracle == oracle and oracle > 0 else float("nan")
         paper = PAPER.get(row["key"])
@@ -205,7 +224,11 @@ def plot_table(rows: list[dict], learned: dict[str, dict], path: str | Path) -> 
     ax_bar.barh(y, [r["mean"] for r in rows], xerr=[r["sd"] for r in rows], color=colors)
     ax_bar.set_yticks(y, labels, fontsize=8)
     ax_bar.invert_yaxis()
-    ax_bar.set_xlabel("deliveries / episode (mean ± sd)")
+    lowest = min(r["mean"] - r["sd"] for r in rows)
+    ax_bar.set_xlim(left=max(0.0, 5 * np.floor(lowest / 5) - 5))
+    for yi, r in zip(y, rows, strict=True):
+        ax_bar.text(r["mean"] + r["sd"] + 0.2, yi, f"{r['mean']:.2f}", va="center", fontsize=7)
+    ax_bar.set_xlabel("deliveries / episode on held-out worlds (mean ± sd)")
     ax_bar.grid(axis="x", alpha=0.3)
     for key, label in LEARNED_ROWS:
         hist = learned.get(key, {}).get("histories", {})
@@ -257,6 +280,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=EVAL_SEED, help="first held-out world seed")
     parser.add_argument("--out", help="write <out>.md, <out>.json and <out>.png")
     parser.add_argument("--no-reference", action="store_true", help="skip random..oracle rows")
+    parser.add_argument("--token", action="store_true",
+                        help="--policy files: exchange prototype ids (codebook rows) instead of "
+                             "messages, whatever mode the policy was trained in")
+    parser.add_argument("--sample", action="store_true",
+                        help="learned policies sample their actions (default: argmax)")
     args = parser.parse_args(argv)
     if not args.runs and not args.policy:
         parser.error("give --runs DIR and/or --policy FILE")
@@ -265,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
 
     for path in args.policy:
         try:
-            s = summarise_kpis(evaluate_policy_file(path, config, args.episodes, args.seed))
+            s = summarise_kpis(evaluate_policy_file(path, config, args.episodes, args.seed,
+                                                    args.sample, True if args.token else None))
         except PolicyFileError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
@@ -277,7 +306,7 @@ def main(argv: list[str] | None = None) -> int:
     cache = Path(args.runs) / "reference_kpis.json"
     reference = {} if args.no_reference else reference_kpis(config, args.episodes, args.seed,
                                                               cache)
-    learned = evaluate_runs(Path(args.runs), config, args.episodes, args.seed)
+    learned = evaluate_runs(Path(args.runs), config, args.episodes, args.seed, args.sample)
     rows = table_rows(reference, learned)
     command = "python -m policies.evaluate_policy " + " ".join(
         sys.argv[1:] if argv is None else argv)
