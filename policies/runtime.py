@@ -44,7 +44,18 @@ class PolicyRuntime:
     def load(cls, path, layout: ObservationLayout, token: bool = False) -> PolicyRuntime:
         """Load and check ``path`` against ``layout``; raises :class:`PolicyError` in one line."""
         torch.set_num_threads(1)  # one agent, one core: several agents share the machine
-        return cls(load_policy(path, layout), token)
+        runtime = cls(load_policy(path, layout), token)
+        runtime.warm_up(layout)
+        return runtime
+
+    def warm_up(self, layout: ObservationLayout) -> None:
+        """One call on zeros, so the first real decision does not pay for loading kernels."""
+        peers = 1  # any count: the unoptimised graph does not specialise on shapes
+        self.act({"self": np.zeros(layout.n_self, np.float32),
+                  "tasks": np.zeros((layout.num_candidates, layout.n_task), np.float32),
+                  "mask": np.zeros(layout.num_candidates, np.int8),
+                  "scan": np.zeros(layout.scan_bins, np.float32)},
+                 np.zeros((peers, self.message_dim), np.float32), np.zeros(peers, bool))
 
     def receive(self, latent: np.ndarray, prototype_id: int) -> np.ndarray:
         """The vector to attend over for a received message (codebook row in token mode)."""
@@ -59,14 +70,20 @@ class PolicyRuntime:
     @torch.no_grad()
     def act(self, obs: dict[str, np.ndarray], peer_messages: np.ndarray,
             peer_mask: np.ndarray) -> tuple[int, np.ndarray, int]:
-        """(action, own unit message, prototype id) for one agent's observation."""
-        logits, message, proto = self.module(
-            torch.from_numpy(np.ascontiguousarray(obs["self"], dtype=np.float32)),
-            torch.from_numpy(np.ascontiguousarray(obs["tasks"], dtype=np.float32)),
-            torch.from_numpy(np.ascontiguousarray(obs["mask"], dtype=np.int8)),
-            torch.from_numpy(np.ascontiguousarray(obs["scan"], dtype=np.float32)),
-            torch.from_numpy(np.ascontiguousarray(peer_messages, dtype=np.float32)),
-            torch.from_numpy(np.ascontiguousarray(peer_mask, dtype=bool)))
+        """(action, own unit message, prototype id) for one agent's observation.
+
+        The TorchScript graph runs unoptimised: the profiling executor would re-specialise and
+        fuse the graph after its first calls, which costs ~100 ms at the first decisions (a
+        lockstep stall) and lets two processes that made different numbers of calls round
+        differently. At this model size the plain interpreter is as fast (measured)."""
+        with torch.jit.optimized_execution(False):
+            logits, message, proto = self.module(
+                torch.from_numpy(np.ascontiguousarray(obs["self"], dtype=np.float32)),
+                torch.from_numpy(np.ascontiguousarray(obs["tasks"], dtype=np.float32)),
+                torch.from_numpy(np.ascontiguousarray(obs["mask"], dtype=np.int8)),
+                torch.from_numpy(np.ascontiguousarray(obs["scan"], dtype=np.float32)),
+                torch.from_numpy(np.ascontiguousarray(peer_messages, dtype=np.float32)),
+                torch.from_numpy(np.ascontiguousarray(peer_mask, dtype=bool)))
         return int(torch.argmax(logits)), message.numpy(), int(proto)
 
 

@@ -5,8 +5,9 @@ TorchScript policy (``policy_path``, the shipped default when unset) on the obse
 peers' messages; publishes its unit-norm message on ``/scalecomm/latent`` (continuous, or the
 prototype id only in ``token`` mode) and its ``action``.
 
-* lockstep: acts on step t only with the peers' step t-1 messages, waiting up to ``peer_wait``
-  for them, so that a ROS run is deterministic (it equals the in-process run, tested).
+* lockstep: acts on step t only with the peers' step t-1 messages, waiting for every peer that is
+  still in the graph (up to ``peer_wait``, a last resort counted as ``peer_wait_expired``), so
+  that a ROS run is deterministic (it equals the in-process run, tested).
 * realtime: acts as soon as the observation arrives with the freshest peer messages.
 
 Peers silent for longer than ``peer_timeout`` are masked out, never zero-filled. Every input is
@@ -44,6 +45,7 @@ from scalecomm_ros.common import (
     SENSOR,
     DropCounter,
     as_numpy,
+    ends_on_shutdown,
     float_array,
     robot_namespace,
 )
@@ -57,7 +59,7 @@ PARAMETERS = {
     "message_mode": ("continuous", "continuous (full unit vector) or token (prototype id only)"),
     "layout": ("small", "warehouse layout the policy must match (preset or YAML path)"),
     "peer_timeout": (5.0, "peers silent this long [s] are masked out"),
-    "peer_wait": (2.0, "lockstep: longest wait for the peers' previous-step messages [s]"),
+    "peer_wait": (30.0, "lockstep: longest wait for a live peer's previous-step message [s]"),
     "discovery_timeout": (10.0, "longest wait for the sim and peers at start [s]"),
 }
 
@@ -98,6 +100,10 @@ class AgentNode(Node):
                                                    LATENT_QOS)
         self.reload_sub = self.create_subscription(String, RELOAD_TOPIC, self.on_reload, RELIABLE)
         self.action_pub = None  # created once discovery is done: the sim waits for it
+        self.live = False  # the action link to the sim is matched: deciding can start
+        self.peer_in_graph = np.zeros(self.num_robots, dtype=bool)
+        self._graph_checked = -np.inf
+        self.peer_wait_expired = 0
         self.started = time.monotonic()
         # Per peer, its recent messages by step: a fast peer may already send step t while we
         # still wait for another peer's t-1, and lockstep needs exactly the t-1 ones.
@@ -117,26 +123,43 @@ class AgentNode(Node):
 
     # ---------------------------------------------------------------- start-up
     def discover(self) -> None:
-        """Refuse a duplicate id; go live (create the action publisher) once the sim and the
-        peers' message links are matched, or after ``discovery_timeout``."""
+        """Refuse a duplicate id; create the action publisher once the sim and every peer's
+        latent link are matched; go live once the sim's action subscription is matched too (or
+        after ``discovery_timeout``). Matched links, not just graph presence: a reliable message
+        sent before its link is matched is lost, and lockstep would then wait for it."""
         topic = f"/{robot_namespace(self.agent_id)}/action"
         waited = time.monotonic() - self.started
         if waited < 0.5:
             return  # let discovery of other participants settle first
-        if self.action_pub is None and self.count_publishers(topic) > 0:
-            self.get_logger().error(f"another node already publishes {topic}: id "
-                                    f"{self.agent_id} is taken; refusing to start")
-            self.exit_code = 2
-            self.discovery_timer.cancel()
-            raise SystemExit(2)
-        sim_seen = self.obs_sub.get_publisher_count() > 0
-        peers_seen = self.latent_pub.get_subscription_count() >= self.num_robots - 1
-        if (sim_seen and peers_seen) or waited > self.params["discovery_timeout"]:
-            self.action_pub = self.create_publisher(Action, "action", RELIABLE)
+        timed_out = waited > self.params["discovery_timeout"]
+        if self.action_pub is None:
+            if self.count_publishers(topic) > 0:
+                self.get_logger().error(f"another node already publishes {topic}: id "
+                                        f"{self.agent_id} is taken; refusing to start")
+                self.exit_code = 2
+                self.discovery_timer.cancel()
+                raise SystemExit(2)
+            sim_seen = self.obs_sub.get_publisher_count() > 0
+            if (sim_seen and self._peer_links_matched()) or timed_out:
+                self.action_pub = self.create_publisher(Action, "action", RELIABLE)
+            return
+        matched = self.action_pub.get_subscription_count()
+        if (matched > 0 and matched >= self.count_subscribers(topic)) or timed_out:
+            self.live = True
             self.discovery_timer.cancel()
             self.get_logger().info(f"amr_{self.agent_id} live (policy {self.policy.path}, "
                                    f"{self.params['mode']}, {self.params['message_mode']})")
             self.publish_status()
+            self.try_act()
+
+    def _peer_links_matched(self) -> bool:
+        """Every peer subscribes to the latent topic and our writer is matched to every reader
+        the graph shows (our own reader included: our broadcasts echo back)."""
+        readers = self.get_subscriptions_info_by_topic(LATENT_TOPIC)
+        namespaces = {info.node_namespace for info in readers}
+        peers = {f"/{robot_namespace(j)}" for j in range(self.num_robots) if j != self.agent_id}
+        return peers <= namespaces and \
+            self.latent_pub.get_subscription_count() >= len(readers)
 
     # ---------------------------------------------------------------- inputs
     def on_scan(self, msg: LaserScan) -> None:
@@ -261,15 +284,33 @@ class AgentNode(Node):
             vectors[j] = self.peer_msgs[j][key]
         if step == 0:
             return have, vectors  # nobody has spoken yet this episode
-        # Wait for every peer not known to be gone (never heard counts as alive at start-up).
-        alive = peers & (fresh | (now - self.started < self.params["peer_timeout"]))
-        if (have | ~alive).all() or now - self.pending_since > self.params["peer_wait"]:
+        # Wait for every peer not known to be gone: one still in the graph, heard lately, or (at
+        # start-up) never heard yet. A slow peer is waited for; only a vanished one is not.
+        alive = peers & (self._peers_in_graph(now) | fresh
+                         | (now - self.started < self.params["peer_timeout"]))
+        if (have | ~alive).all():
+            return have, vectors
+        if now - self.pending_since > self.params["peer_wait"]:
+            self.peer_wait_expired += 1
+            self.get_logger().warning(
+                f"step {step}: no step-{step - 1} message from amr_"
+                f"{np.flatnonzero(alive & ~have).tolist()} after {self.params['peer_wait']} s; "
+                "acting without it (this run is no longer deterministic)")
             return have, vectors
         return None
 
+    def _peers_in_graph(self, now: float) -> np.ndarray:
+        """Which robots have an action publisher in the graph (refreshed every 0.25 s)."""
+        if now - self._graph_checked > 0.25:
+            self._graph_checked = now
+            self.peer_in_graph = np.array(
+                [self.count_publishers(f"/{robot_namespace(j)}/action") > 0
+                 for j in range(self.num_robots)])
+        return self.peer_in_graph
+
     def try_act(self) -> None:
         msg = self.pending
-        if msg is None or self.action_pub is None:
+        if msg is None or not self.live:
             return
         ready = self.peers_ready(msg.step, int(msg.episode))
         if ready is None:
@@ -310,8 +351,8 @@ class AgentNode(Node):
 
     def publish_status(self) -> None:
         lat = np.asarray(self.latencies[-1000:]) * 1e3
-        status = {"agent_id": self.agent_id, "live": self.action_pub is not None,
-                  "decisions": self.decisions,
+        status = {"agent_id": self.agent_id, "live": self.live,
+                  "decisions": self.decisions, "peer_wait_expired": self.peer_wait_expired,
                   "policy": str(self.policy.path), "dropped": self.drops.counts,
                   "latency_ms_median": float(np.median(lat)) if len(lat) else None,
                   "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None}
@@ -364,24 +405,23 @@ def _overrides(args) -> dict:
 def run_agents(ids: list[int], overrides: dict, ros_args: list[str]) -> int:
     """Build one AgentNode per id and spin them together; exit code 2 on a start-up error."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+    from rclpy.executors import SingleThreadedExecutor
 
     rclpy.init(args=ros_args)
     nodes = []
     code = 0
     try:
-        nodes = [AgentNode(i, overrides) for i in ids]
-        executor = SingleThreadedExecutor()
-        for node in nodes:
-            executor.add_node(node)
-        executor.spin()
+        with ends_on_shutdown():
+            nodes = [AgentNode(i, overrides) for i in ids]
+            executor = SingleThreadedExecutor()
+            for node in nodes:
+                executor.add_node(node)
+            executor.spin()
     except PolicyError as err:
         print(f"error: {err}", file=sys.stderr)
         code = 2
     except SystemExit as err:
         code = int(err.code or 0)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     finally:
         for node in nodes:
             node.destroy_node()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import array
 import json
+from contextlib import contextmanager
 
 import numpy as np
 from rclpy.qos import (
@@ -91,18 +92,37 @@ class DropCounter:
         self.publisher.publish(String(data=json.dumps(self.counts, sort_keys=True)))
 
 
+@contextmanager
+def ends_on_shutdown(context=None):
+    """Treat Ctrl-C and a shutdown of the ROS context as the normal end of a node's life.
+
+    rclpy's SIGINT handler shuts the context down from under a spinning executor; depending on
+    where the spin is at that moment it raises KeyboardInterrupt, ExternalShutdownException or
+    an RCLError ("the given context is not valid") from the next wait set. All three are the
+    same event; an error while the context is still valid is a real error and propagates.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        yield
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if rclpy.ok(context=context):
+            raise
+
+
 def spin_node(node_factory, args=None) -> int:
     """The ros2/demos main(): init, build, spin, shut down cleanly on Ctrl-C or shutdown."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
 
     rclpy.init(args=args)
     node = None
     try:
-        node = node_factory()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        with ends_on_shutdown():
+            node = node_factory()
+            rclpy.spin(node)
     finally:
         if node is not None:
             code = getattr(node, "exit_code", 0)

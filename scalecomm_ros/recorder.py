@@ -37,12 +37,12 @@ import rclpy
 import yaml
 from mcap import __version__ as mcap_version
 from mcap.writer import CompressionType, Writer
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
 from scalecomm_ros import mcap_io
+from scalecomm_ros.common import ends_on_shutdown
 
 DEFAULT_CHUNK_SIZE = 256 * 1024
 ROSBAG2_METADATA_VERSION = 9  # the Jazzy metadata layout (QoS policies as strings)
@@ -518,20 +518,16 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     rclpy.init(args=argv)
     node = None
     try:
-        node = RecorderNode(
-            recorder, args.topics, exclude=args.exclude, discovery_period_s=args.discovery_period
-        )
-        while rclpy.ok() and not recorder.stopped:
-            rclpy.spin_once(node, timeout_sec=0.2)
-        if recorder.stopped:
-            node.get_logger().info("limit reached, recording stopped")
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise
-        # SIGINT/SIGTERM shut the context down inside spin_once (rclpy then fails to build its
-        # wait set); the recorder itself is consistent and gets closed below.
+        # A signal ends the recording between two chunks' worth of callbacks: the recorder
+        # itself is consistent and gets closed below.
+        with ends_on_shutdown():
+            node = RecorderNode(
+                recorder, args.topics, exclude=args.exclude,
+                discovery_period_s=args.discovery_period)
+            while rclpy.ok() and not recorder.stopped:
+                rclpy.spin_once(node, timeout_sec=0.2)
+            if recorder.stopped:
+                node.get_logger().info("limit reached, recording stopped")
     finally:
         recorder.close()
         print(

@@ -7,8 +7,10 @@ Publishes ``/clock``, per robot ``amr_<id>/scan`` (sensor_msgs/LaserScan, sensor
 Two clocks of operation:
 
 * **lockstep**: step t+1 is simulated once every live agent's action for step t has arrived, or
-  ``action_timeout`` passed (a missing action counts as skip). Deterministic, as fast as the CPUs
-  allow. An agent is live when it has a publisher on its action topic.
+  ``action_timeout`` passed (a missing action counts as skip, in ``missed_actions``).
+  Deterministic, as fast as the CPUs allow. An agent is live while our subscription to its
+  action topic is matched to its publisher: an agent that exits is not waited for, a slow one
+  is (the timeout is a last resort for a hung one).
 * **realtime**: one step every ``step_seconds / real_time_factor`` wall seconds, with whatever
   actions arrived for the current step.
 
@@ -58,7 +60,7 @@ PARAMETERS = {
     "episodes": (1, "episodes to run before the node exits (0 = run forever)"),
     "mode": ("lockstep", "lockstep (wait for every live agent) or realtime (fixed rate)"),
     "real_time_factor": (1.0, "realtime mode: simulated seconds per wall second"),
-    "action_timeout": (2.0, "lockstep: wall seconds to wait for missing actions [s]"),
+    "action_timeout": (30.0, "lockstep: longest wait for a live agent's action [s]"),
     "startup_timeout": (60.0, "wall seconds to wait for the expected agents before step 0 [s]"),
     "expected_agents": (-1, "agents to wait for before step 0 (-1 = every robot, 0 = none)"),
     "trajectory_png": ("", "write the episode's trajectories to this PNG at its end"),
@@ -131,8 +133,7 @@ class SimNode(Node):
         now = time.monotonic()
         if force or now - self._live_checked > 0.25:
             self._live_checked = now
-            self.live = np.array([self.count_publishers(f"/{robot_namespace(i)}/action") > 0
-                                  for i in range(self.num_robots)])
+            self.live = np.array([sub.get_publisher_count() > 0 for sub in self.action_subs])
 
     def on_action(self, topic_id: int, msg: Action) -> None:
         if self.finished:
@@ -180,6 +181,13 @@ class SimNode(Node):
                 and all(self.count_subscribers(f"/{robot_namespace(i)}/action") >= 2
                         for i in live))
 
+    def _observations_linked(self) -> bool:
+        """Our observation writer of every live agent is matched to every reader in the graph:
+        step 0 sent before that would be lost to it."""
+        return all(self.obs_pubs[i].get_subscription_count()
+                   >= max(1, self.count_subscribers(f"/{robot_namespace(i)}/observation"))
+                   for i in np.flatnonzero(self.live))
+
     def realtime_tick(self) -> None:
         if self.finished:
             return
@@ -191,7 +199,8 @@ class SimNode(Node):
     def wait_for_agents(self) -> None:
         """Step 0 goes out once the expected agents (and recorder) are there, or on timeout."""
         self.refresh_live()
-        ready = self.live.sum() >= self.expected and self._recorder_ready()
+        ready = (self.live.sum() >= self.expected and self._observations_linked()
+                 and self._recorder_ready())
         waited = time.monotonic() - self._startup_began
         if ready or waited > self.params["startup_timeout"]:
             if not ready:

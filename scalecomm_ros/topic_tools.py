@@ -35,6 +35,7 @@ from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
 from rclpy.utilities import remove_ros_args
 
+from scalecomm_ros.common import ends_on_shutdown
 from scalecomm_ros.mcap_io import message_class
 
 HZ_WINDOW = 10000
@@ -370,13 +371,9 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     rclpy.init(args=argv)
     node = None
     try:
-        node = _make_node()
-        args.run(node, args)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        if rclpy.ok():
-            raise  # a signal that shuts the context down inside spin_once is not an error
+        with ends_on_shutdown():
+            node = _make_node()
+            args.run(node, args)
     finally:
         if node is not None:
             node.destroy_node()

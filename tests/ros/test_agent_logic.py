@@ -72,6 +72,7 @@ def test_lockstep_gives_up_waiting_after_peer_wait(make_agent):
     time.sleep(0.25)
     mask, _ = agent.peers_ready(1)
     assert mask.tolist() == [False, True, False]  # the silent peer is masked, not zero-filled
+    assert agent.peer_wait_expired == 1  # and the lost determinism is counted
 
 
 def test_realtime_masks_peers_silent_for_longer_than_peer_timeout(make_agent):
