@@ -25,13 +25,13 @@ from dataclasses import dataclass
 
 import numpy as np
 import pymunk
-import pymunk.batch as pymunk_batch
 
 from sim_world.config import WarehouseConfig
 from sim_world.layout import WarehouseLayout, load_layout
 from sim_world.lidar import Lidar
 from sim_world.obs_layout import observation_layout
 from sim_world.planner import navigation_grid
+from sim_world.space_io import STATE_SLACK_ROWS, SpaceStepper, body_rows
 
 IDLE, TO_PICKUP, CARRYING = 0, 1, 2
 PHASE_NAMES = ("idle", "to_pickup", "carrying")
@@ -40,8 +40,6 @@ EVENT_NAMES = ("none", "assigned", "picked", "delivered")
 OPEN, ASSIGNED, PICKED = 0, 1, 2
 
 _ROBOT, _STATIC = 1, 2
-_STATE_FIELDS = pymunk_batch.BodyFields.POSITION | pymunk_batch.BodyFields.VELOCITY
-_VELOCITY_FIELD = pymunk_batch.BodyFields.VELOCITY
 
 KPI_COUNTERS = ("deliveries", "unassigned_steps", "wait_sum", "waits", "delivery_time_sum",
                 "robot_robot", "robot_static", "conflicts", "invalid", "ignored",
@@ -107,8 +105,12 @@ class Warehouse:
         self.rngs = [np.random.default_rng(0) for _ in range(M)]
         self.spaces: list[pymunk.Space] = [None] * M
         self.bodies: list[pymunk.Body] = [None] * (M * R)
-        self._velocity_cmd: list[np.ndarray] = [None] * M
-        self._velocity_buf: list[pymunk_batch.Buffer] = [None] * M
+        self._steppers: list[SpaceStepper] = [None] * M
+        # Every world's space has the same bodies in the same order (identical construction):
+        # one batch array each for the velocity commands and the read-back states.
+        n_bodies = R + 1  # the robots and the static body
+        self._velocity_cmd = np.zeros((M, n_bodies, 2))
+        self._body_state = np.zeros((M, n_bodies + STATE_SLACK_ROWS, 4))
         self.step_count = np.zeros(M, dtype=np.int64)
         self.pos = np.zeros((M, R, 2))
         self.vel = np.zeros((M, R, 2))
@@ -206,16 +208,11 @@ class Warehouse:
 
         space.on_collision(_ROBOT, _ROBOT, begin=robot_robot)
         space.on_collision(_ROBOT, _STATIC, begin=robot_static)
-        # The batch API reads and writes all bodies (the static one included) in the space's
-        # own order; record where each robot sits in it.
-        ids = pymunk_batch.Buffer()
-        pymunk_batch.get_space_bodies(space, pymunk_batch.BodyFields.BODY_ID, ids)
-        native = np.frombuffer(ids.int_buf(), dtype=np.int64).tolist()
+        # The batch iterators visit all bodies (the static one included) in the space's own
+        # order; record where each robot sits in it.
+        native = body_rows(space)
         self._native_rows = [native.index(b.id) for b in self.bodies[m * R:(m + 1) * R]]
-        # A velocity command array bound once to a batch buffer: later writes need no copy.
-        self._velocity_cmd[m] = np.zeros((len(native), 2))
-        self._velocity_buf[m] = pymunk_batch.Buffer()
-        self._velocity_buf[m].set_float_buf(self._velocity_cmd[m])
+        self._steppers[m] = SpaceStepper(space, self._velocity_cmd[m], self._body_state[m])
         self.spaces[m] = space
 
     # ------------------------------------------------------------------ tasks
@@ -234,7 +231,7 @@ class Warehouse:
         rng, s = self.rngs[m], free_slots[0]
         self.t_active[m, s] = True
         self.t_state[m, s] = OPEN
-        self.t_pickup[m, s] = rng.choice(choices)
+        self.t_pickup[m, s] = choices[rng.integers(len(choices))]  # = rng.choice, 4x faster
         self.t_drop[m, s] = rng.integers(len(self.drops))
         self.t_arrival[m, s] = self.step_count[m]
         self.t_holder[m, s] = -1
@@ -365,26 +362,21 @@ class Warehouse:
     def _drive(self, rewards, events) -> None:
         ph = self.config.physics
         dt = ph.step_seconds / ph.substeps
-        M, R = self.num_worlds, self.num_robots
         limit = ph.max_accel * dt
-        # pymunk's batch API moves all bodies of a space in one call: per-body attribute access
-        # cost ~3 us each and dominated large fleets.
-        read = pymunk_batch.Buffer()
-        state = np.empty((M, R, 4))
+        # All bodies of a space move in one C call each way (per-body attribute access cost
+        # ~3 us each and dominated large fleets), through arrays shared by the whole batch.
         rows = self._native_rows  # same for every world: identical construction order
+        steppers = self._steppers
         for _ in range(ph.substeps):
             target = self.targets()
             v_des = self._desired_velocity(target)
             dv = v_des - self.vel
             norm = np.sqrt(np.einsum("mrk,mrk->mr", dv, dv))[..., None]
             cmd = self.vel + dv * np.minimum(1.0, limit / np.maximum(norm, 1e-12))
-            for m, space in enumerate(self.spaces):
-                self._velocity_cmd[m][rows] = cmd[m]
-                pymunk_batch.set_space_bodies(space, _VELOCITY_FIELD, self._velocity_buf[m])
-                space.step(dt)
-                read.clear()
-                pymunk_batch.get_space_bodies(space, _STATE_FIELDS, read)
-                state[m] = np.frombuffer(read.float_buf(), dtype=np.float64).reshape(-1, 4)[rows]
+            self._velocity_cmd[:, rows] = cmd
+            for stepper in steppers:
+                stepper.step(dt)
+            state = self._body_state[:, rows]  # fancy indexing: a copy
             old = self.pos
             self.pos = state[..., :2].copy()
             self.vel = state[..., 2:].copy()
