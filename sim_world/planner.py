@@ -62,8 +62,12 @@ class NavigationGrid:
     def cell_index(self, points: np.ndarray) -> np.ndarray:
         """Flat cell index of each (x, y) point [m], clipped to the grid."""
         pts = np.asarray(points, dtype=np.float64)
-        col = np.clip((pts[..., 0] / self.resolution).astype(np.int64), 0, self.cols - 1)
-        row = np.clip((pts[..., 1] / self.resolution).astype(np.int64), 0, self.rows - 1)
+        # np.minimum/maximum, not np.clip: this runs at every physics substep, and np.clip's
+        # Python-level dispatch costs more than the arithmetic on a few hundred points.
+        col = np.minimum(np.maximum((pts[..., 0] / self.resolution).astype(np.int64), 0),
+                         self.cols - 1)
+        row = np.minimum(np.maximum((pts[..., 1] / self.resolution).astype(np.int64), 0),
+                         self.rows - 1)
         return row * self.cols + col
 
     def _occupancy(self) -> np.ndarray:

@@ -34,6 +34,7 @@ from sim_world.planner import navigation_grid
 from sim_world.space_io import STATE_SLACK_ROWS, SpaceStepper, body_rows
 
 IDLE, TO_PICKUP, CARRYING = 0, 1, 2
+_TO_RIGHT = np.array([1.0, -1.0])  # (dy, dx) * this = the unit vector to the right of (dx, dy)
 PHASE_NAMES = ("idle", "to_pickup", "carrying")
 EV_NONE, EV_ASSIGNED, EV_PICKED, EV_DELIVERED = 0, 1, 2, 3
 EVENT_NAMES = ("none", "assigned", "picked", "delivered")
@@ -96,6 +97,11 @@ class Warehouse:
         # Path length pickup -> drop-off, (P, D) [m].
         self.pickup_to_drop = drop_rows[:, self.grid.target_cells[:n_p]].T * self.grid.resolution
         self.capacity = max(cfg.tasks.max_open_tasks + self.num_robots, self.K)
+        # Constants of the controller, computed once (it runs at every physics substep).
+        R = self.num_robots
+        self._self_pairs_inf = np.where(np.eye(R, dtype=bool), np.inf, 0.0)
+        self._yield_cos = np.cos(np.radians(cfg.physics.yield_cone_deg))
+        self._id_priority = R - 1 - np.arange(R)
         self.record_trajectory = False
         self._allocate()
         self.reset([cfg.seed + m for m in range(num_worlds)])
@@ -367,8 +373,8 @@ class Warehouse:
         # ~3 us each and dominated large fleets), through arrays shared by the whole batch.
         rows = self._native_rows  # same for every world: identical construction order
         steppers = self._steppers
+        target = self.targets()  # changes only when a robot arrives
         for _ in range(ph.substeps):
-            target = self.targets()
             v_des = self._desired_velocity(target)
             dv = v_des - self.vel
             norm = np.sqrt(np.einsum("mrk,mrk->mr", dv, dv))[..., None]
@@ -385,7 +391,8 @@ class Warehouse:
             self.distance += moved
             self.heading = np.where(moved > 1e-3, np.arctan2(step[..., 1], step[..., 0]),
                                     self.heading)
-            self._check_arrivals(target, rewards, events)
+            if self._check_arrivals(target, rewards, events):
+                target = self.targets()
 
     def _desired_velocity(self, target) -> np.ndarray:
         ph = self.config.physics
@@ -401,7 +408,7 @@ class Warehouse:
         speed = np.minimum(ph.max_speed, np.sqrt(2 * ph.max_accel * dist_goal))
         ahead, dist = self._ahead(direction)
         speed *= self._yield_factor(ahead, dist, busy)
-        right = np.stack([direction[..., 1], -direction[..., 0]], axis=-1)
+        right = direction[..., ::-1] * _TO_RIGHT  # (dy, -dx)
         side = (ahead.any(axis=2) & busy)[..., None] * ph.sidestep
         v = (direction + right * side) * speed[..., None]
         return np.where(busy[..., None], v, 0.0)
@@ -411,9 +418,9 @@ class Warehouse:
         ph = self.config.physics
         rel = self.pos[:, None, :, :] - self.pos[:, :, None, :]
         dist = np.sqrt(np.einsum("mijk,mijk->mij", rel, rel))
-        dist[:, np.arange(self.num_robots), np.arange(self.num_robots)] = np.inf
+        dist += self._self_pairs_inf  # a robot is never ahead of itself
         cos = np.einsum("mijk,mik->mij", rel, direction) / np.maximum(dist, 1e-9)
-        ahead = (dist < ph.yield_distance) & (cos > np.cos(np.radians(ph.yield_cone_deg)))
+        ahead = (dist < ph.yield_distance) & (cos > self._yield_cos)
         return ahead, dist
 
     def _yield_factor(self, ahead, dist, busy) -> np.ndarray:
@@ -422,21 +429,22 @@ class Warehouse:
         Priority: carrying > to-pickup > idle, then the lower id; a strict order, so two robots
         never wait for each other.
         """
-        R = self.num_robots
-        prio = self.phase * R + (R - 1 - np.arange(R))
+        prio = self.phase * self.num_robots + self._id_priority
         must_yield = ahead & (prio[:, None, :] > prio[:, :, None]) & busy[:, None, :]
         r2 = 2 * self.layout.robot_radius
         gap = np.where(must_yield, dist - r2, np.inf).min(axis=2)
-        return np.clip(gap / (self.config.physics.yield_distance - r2), 0.0, 1.0)
+        factor = gap / (self.config.physics.yield_distance - r2)
+        return np.minimum(np.maximum(factor, 0.0, out=factor), 1.0, out=factor)
 
-    def _check_arrivals(self, target, rewards, events) -> None:
+    def _check_arrivals(self, target, rewards, events) -> bool:
+        """Pickups and deliveries of robots now at their target; True if there were any."""
         busy = target >= 0
         goal = self.grid.targets[np.maximum(target, 0)]
         off = goal - self.pos
         arrived = busy & (np.einsum("mrk,mrk->mr", off, off)
                           < self.config.physics.arrive_radius ** 2)
         if not arrived.any():
-            return
+            return False
         rw = self.config.rewards
         picked = arrived & (self.phase == TO_PICKUP)
         pm, pr = np.nonzero(picked)
@@ -456,6 +464,7 @@ class Warehouse:
         np.add.at(self.kpi["delivery_time_sum"], dm, lead_time)
         for m, r, t in zip(dm.tolist(), dr.tolist(), dt.tolist(), strict=False):
             self.delivered_log[m].append((int(self.step_count[m]) + 1, r, int(self.t_drop[m, t])))
+        return True
 
     # ------------------------------------------------------------------ sensing
     def observe(self, scans: np.ndarray | None = None) -> dict[str, np.ndarray]:
