@@ -61,6 +61,8 @@ def run_command(row: str, seed: int, args) -> list[str] | None:
 
 
 def ensure_ssl(args) -> None:
+    """Train the missing Phase I checkpoints (``--jobs`` side by side) or say which are missing."""
+    missing = []
     for method in sorted({init for init, _ in ROWS.values() if init != "scratch"}):
         ckpt = Path(args.ssl_dir) / method / "checkpoint.pt"
         if ckpt.is_file():
@@ -68,8 +70,13 @@ def ensure_ssl(args) -> None:
         if not args.train_ssl:
             sys.exit(f"error: {ckpt} missing (run python -m policies.ssl --method {method} "
                      f"--out {ckpt.parent}, or pass --train-ssl)")
-        subprocess.run([sys.executable, "-m", "policies.ssl", "--method", method, "--out",
-                        str(ckpt.parent), "--no-progress"], cwd=ROOT, check=True)
+        missing.append([sys.executable, "-m", "policies.ssl", "--method", method, "--out",
+                        str(ckpt.parent), "--no-progress"])
+    run_all(missing, args.jobs, Path(args.runs) / "logs")
+    still = [cmd[cmd.index("--out") + 1] for cmd in missing
+             if not (Path(cmd[cmd.index("--out") + 1]) / "checkpoint.pt").is_file()]
+    if still:
+        sys.exit(f"error: Phase I training failed for {still} (logs in {args.runs}/logs)")
 
 
 def run_all(commands: list[list[str]], jobs: int, log_dir: Path) -> None:

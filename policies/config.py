@@ -3,8 +3,9 @@
 Every config in ``policies/`` is a (possibly nested) ``@dataclass`` with a docstring under each
 field. This module holds the one generic way to build such a config from a mapping (unknown keys
 are errors, nested dataclasses recurse, tuples stay tuples) and to apply ``key.sub=value``
-overrides, whose values are parsed as YAML scalars (``epochs=3``, ``loss.tau=0.2``,
-``terms.proto=false``).
+overrides, whose values are parsed against the field's type (``epochs=3``, ``loss.tau=0.2``,
+``lr=1e-3``, ``terms.proto=false``, ``comm=off`` for a string field); a value of the wrong type
+is refused with a message naming the field.
 """
 
 from __future__ import annotations
@@ -33,13 +34,40 @@ def config_from_dict(cls: type[T], data: dict[str, Any] | None) -> T:
     kwargs = {}
     for name, value in data.items():
         hint = hints[name]
+        if isinstance(value, _Override):
+            parsed = yaml.safe_load(value)
+            # A string field keeps the text unless YAML read a string from it (quotes removed).
+            value = str(value) if hint is str and not isinstance(parsed, str) else parsed
         if is_dataclass(hint):
             kwargs[name] = config_from_dict(hint, value)
         elif typing.get_origin(hint) is tuple and isinstance(value, list):
             kwargs[name] = tuple(value)
         else:
-            kwargs[name] = value
+            kwargs[name] = _coerce(f"{cls.__name__}.{name}", hint, value)
     return cls(**kwargs)
+
+
+class _Override(str):
+    """A command-line override's raw text: parsed as YAML unless the field is a string, so that
+    ``comm=off`` stays "off" (YAML 1.1 reads it as false) and ``lr=1e-3`` becomes a float."""
+
+
+def _coerce(where: str, hint, value):
+    """``value`` as the field's scalar type, or a one-line ValueError saying what is wrong."""
+    if hint is float and isinstance(value, (int, str)) and not isinstance(value, bool):
+        try:
+            return float(value)
+        except ValueError:
+            raise ValueError(f"{where}: expected a number, got {value!r}") from None
+    if hint is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    expected = {float: (int, float), int: (int,), bool: (bool,), str: (str,)}.get(hint)
+    if expected and (not isinstance(value, expected) or (hint is not bool
+                                                         and isinstance(value, bool))):
+        hint_name = hint.__name__
+        quote = " (quote it in YAML)" if hint is str else ""
+        raise ValueError(f"{where}: expected {hint_name}, got {value!r}{quote}")
+    return value
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
@@ -75,7 +103,7 @@ def apply_override(data: dict[str, Any], item: str) -> None:
     node = data
     for part in parts[:-1]:
         node = node.setdefault(part, {})
-    node[parts[-1]] = yaml.safe_load(raw)
+    node[parts[-1]] = _Override(raw)  # parsed against the field's type in config_from_dict
 
 
 def save_config(cfg: Any, path: str | Path) -> None:

@@ -266,7 +266,8 @@ def _report(kpi, record: str, args) -> None:
     kpis = {"episode": kpi.episode, "step": kpi.step, "deliveries": kpi.deliveries,
             "unassigned_pct": kpi.unassigned_pct, "mean_wait_steps": kpi.mean_wait_steps,
             "mean_delivery_steps": kpi.mean_delivery_steps, "collisions": kpi.collisions,
-            "conflicts": kpi.conflicts, "distance_m": kpi.distance_m,
+            "conflicts": kpi.conflicts, "tasks_expired": kpi.tasks_expired,
+            "distance_m": kpi.distance_m,
             "missed_actions": kpi.missed_actions}
     print("\nKPIs (last episode):")
     for key, value in kpis.items():

@@ -331,6 +331,7 @@ class SimNode(Node):
         msg.mean_delivery_steps = k["mean_delivery_steps"]
         msg.collisions = int(k["collisions"])
         msg.conflicts = int(k["conflicts"])
+        msg.tasks_expired = int(k["tasks_expired"])
         msg.distance_m = k["distance_m"]
         msg.missed_actions = self.missed_actions
         recent = [t for t in self._step_wall if t > time.monotonic() - 1.0]

@@ -51,6 +51,11 @@ class TaskConfig:
     """Candidates come from this many oldest open tasks (the queue head); 0 = all open tasks."""
     max_open_tasks: int = 20
     """Open (not yet picked) tasks at most; arrivals beyond it are turned away and counted."""
+    patience: int = 45
+    """Decision steps an open task waits for a robot before it is cancelled (counted in the
+    ``tasks_expired`` KPI), like an order with a pick-up deadline; 0 = tasks never expire.
+    Expiry is what makes the choice of task matter: without it every queued job must be
+    served anyway, and nearest-first is as good as any central assignment."""
 
 
 @dataclass

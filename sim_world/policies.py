@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim_world.world import CARRYING, IDLE, Warehouse
+from sim_world.world import IDLE, Warehouse
 
 # A bid on the wire: task uid (uint32) + cost (float32); a bid message adds agent id (uint16)
 # and a bid count (uint8).
@@ -123,13 +123,13 @@ def greedy_from_mask(mask: np.ndarray, idle: np.ndarray) -> np.ndarray:
 
 
 class OraclePolicy(Policy):
-    """Centralised, full-information assignment with look-ahead (Hungarian algorithm).
+    """Centralised, full-information assignment (Hungarian algorithm).
 
-    Every step it solves one optimal assignment of the open candidate tasks to *all* robots:
-    an idle robot's cost is its path to the pickup; a busy robot's cost is what it has left to
-    drive (to its pickup, then its drop-off) plus the path from its drop-off to the pickup. An
-    idle robot takes its matched task; if a soon-free robot is the better match for every task it
-    could take, it waits (skip) instead of driving across the warehouse.
+    Every step it solves one optimal assignment of the idle robots to the open candidate tasks,
+    minimising each robot's whole job: its path to the pickup plus the pickup-to-drop leg. With
+    tasks that expire, that is what throughput rewards: a near pickup with a drop-off across the
+    warehouse costs more than a farther pickup next to its drop-off. Idle robots left without a
+    task (more robots than tasks) wait.
     """
 
     name = "oracle"
@@ -150,28 +150,20 @@ class OraclePolicy(Policy):
             return actions
         cand = world.cand[m]
         tasks = np.unique(cand[idle][ok[idle]])
-        grid, res = world.grid, world.grid.resolution
+        column = {int(t): c for c, t in enumerate(tasks)}
         big = 1e6
-        cost = np.full((R, len(tasks)), big)
-        pick_targets = world.t_pickup[m, tasks]
-        for r in idle:
+        # Dummy columns let robots stay unmatched when there are fewer tasks than robots.
+        cost = np.full((len(idle), len(tasks) + len(idle)), big / 2)
+        cost[:, :len(tasks)] = big
+        for row, r in enumerate(idle):
             for k in np.flatnonzero(ok[r]):
-                cost[r, np.searchsorted(tasks, cand[r, k])] = world.task_dist[m, cand[r, k], r]
-        for r in np.flatnonzero(world.task_of[m] >= 0):
-            t = world.task_of[m, r]
-            drop = world.t_drop[m, t]
-            left = grid.path_distance(grid.drop_target(drop), world.pos[m, r])
-            if world.phase[m, r] != CARRYING:
-                left = world.task_dist[m, t, r] + world.pickup_to_drop[world.t_pickup[m, t], drop]
-            from_drop = grid.distance_cells[pick_targets, grid.target_cells[
-                grid.drop_target(drop)]] * res
-            cost[r] = left + from_drop
-        # Dummy columns let robots stay unmatched; an idle robot left over simply waits.
-        cost = np.concatenate([cost, np.full((R, R), big / 2)], axis=1)
+                t = cand[r, k]
+                cost[row, column[int(t)]] = (world.task_dist[m, t, r] + world.pickup_to_drop[
+                    world.t_pickup[m, t], world.t_drop[m, t]])
         col = hungarian(cost)
-        for r in idle:
-            c = col[r]
-            if c < len(tasks) and cost[r, c] < big:
+        for row, r in enumerate(idle):
+            c = col[row]
+            if c < len(tasks) and cost[row, c] < big:
                 actions[r] = int(np.flatnonzero(cand[r] == tasks[c])[0])
         return actions
 

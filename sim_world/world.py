@@ -13,7 +13,8 @@ controller follows the cached distance field of :mod:`sim_world.planner` towards
 target, yields to higher-priority robots ahead (carrying > going to a pickup > idle, then the
 lower id) and sidesteps to the right so that two-lane aisles pass both ways.
 
-Task lifecycle: open -> assigned -> picked -> delivered. When several idle robots choose the
+Task lifecycle: open -> assigned -> picked -> delivered, or open -> expired when no robot has
+taken it within ``TaskConfig.patience`` steps. When several idle robots choose the
 same open task in one step, the one with the shorter path gets it (ties: lower id); the others
 record a conflict. Each world draws tasks and sensor noise from its own generator, so a world
 behaves the same whether it runs alone or in a batch.
@@ -44,7 +45,7 @@ _ROBOT, _STATIC = 1, 2
 
 KPI_COUNTERS = ("deliveries", "unassigned_steps", "wait_sum", "waits", "delivery_time_sum",
                 "robot_robot", "robot_static", "conflicts", "invalid", "ignored",
-                "tasks_arrived", "tasks_rejected")
+                "tasks_arrived", "tasks_rejected", "tasks_expired")
 
 
 @dataclass
@@ -246,6 +247,17 @@ class Warehouse:
         self.kpi["tasks_arrived"][m] += 1
         return True
 
+    def _expire_tasks(self) -> None:
+        """Cancel the open tasks that have waited longer than ``patience`` steps."""
+        patience = self.config.tasks.patience
+        if patience <= 0:
+            return
+        expired = (self.t_active & (self.t_state == OPEN)
+                   & (self.step_count[:, None] - self.t_arrival > patience))
+        if expired.any():
+            self.t_active[expired] = False
+            self.kpi["tasks_expired"] += expired.sum(axis=1)
+
     def open_task_counts(self) -> np.ndarray:
         """(M,) open (unassigned) tasks per world."""
         return np.sum(self.t_active & (self.t_state == OPEN), axis=1)
@@ -307,6 +319,7 @@ class Warehouse:
         self._contacts[:] = 0
         self._drive(rewards, events)
         self.step_count += 1
+        self._expire_tasks()
         for m in range(M):
             for _ in range(self.rngs[m].poisson(cfg.tasks.arrival_rate)):
                 self._spawn_task(m)
@@ -574,5 +587,6 @@ class Warehouse:
             "distance_m": float(self.distance[m].sum()),
             "tasks_arrived": float(k["tasks_arrived"]),
             "tasks_rejected": float(k["tasks_rejected"]),
+            "tasks_expired": float(k["tasks_expired"]),
             "steps": float(steps),
         }

@@ -14,6 +14,7 @@ float32 mean_wait_steps       # mean steps from a task's arrival to its assignme
 float32 mean_delivery_steps   # mean steps from a task's arrival to its drop-off
 uint32 collisions             # robot-robot and robot-shelf contacts
 uint32 conflicts              # claims lost because another robot chose the same task that step
+uint32 tasks_expired          # open tasks cancelled after waiting longer than the world's patience
 float32 distance_m            # total distance driven by all robots [m]
 uint32 missed_actions         # actions that did not arrive in time and were counted as skip
 float32 steps_per_s           # sim decision steps per wall-clock second, over the last second

@@ -97,6 +97,7 @@ def test_kpi_roundtrip():
             mean_delivery_steps=31.5,
             collisions=1,
             conflicts=4,
+            tasks_expired=9,
             distance_m=512.75,
             missed_actions=0,
             steps_per_s=420.0,

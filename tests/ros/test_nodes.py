@@ -54,7 +54,7 @@ def _in_process(policy, steps, token=False):
 
 
 KPI_KEYS = ("deliveries", "unassigned_pct", "mean_wait_steps", "mean_delivery_steps",
-            "collisions", "conflicts")
+            "collisions", "conflicts", "tasks_expired")
 
 
 def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_policy):

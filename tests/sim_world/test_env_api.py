@@ -129,7 +129,9 @@ def test_default_small_scenario_tells_policies_apart():
         means[name] = np.mean([k["deliveries"] for k in kpis])
         if name in ("oracle", "auction"):
             assert all(k["conflicts"] == 0 for k in kpis)
-    assert means["oracle"] >= 1.2 * means["random"], means
+    # The goals: oracle at least +30 % over random, greedy measurably short of oracle.
+    assert means["oracle"] >= 1.3 * means["random"], means
+    assert means["oracle"] >= 1.02 * means["greedy"], means
     assert means["greedy"] >= 1.1 * means["random"], means
 
 

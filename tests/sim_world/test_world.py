@@ -113,6 +113,45 @@ def test_task_lifecycle_open_assigned_picked_delivered():
     assert world.kpis()["deliveries"] == 1
 
 
+@pytest.mark.parametrize("patience", [0, 5])
+def test_open_tasks_expire_after_patience_and_are_counted(patience):
+    cfg = WarehouseConfig(layout="small", tasks=TaskConfig(arrival_rate=0.0, initial_tasks=4,
+                                                           patience=patience))
+    world = Warehouse(cfg)
+    first = world.cand[0, 0, 0]
+    world.step(np.array([[0, world.K, world.K]]))  # robot 0 takes one task: it never expires
+    for _ in range(6):
+        world.step(np.full((1, 3), world.K))
+    open_now = world.t_active[0] & (world.t_state[0] == OPEN)
+    if patience == 0:
+        assert open_now.sum() == 3 and world.kpis()["tasks_expired"] == 0
+    else:
+        assert open_now.sum() == 0 and world.kpis()["tasks_expired"] == 3
+        assert (world.cand[0, 1:] == -1).all()  # expired tasks are no longer offered
+    assert world.t_active[0, first] and world.t_state[0, first] != OPEN
+
+
+def test_oracle_gives_an_idle_robot_its_shortest_whole_job():
+    world = Warehouse(WarehouseConfig(layout="small"), num_worlds=8)
+    oracle = make_policy("oracle")
+    checked = 0
+    for _ in range(40):
+        actions = oracle.act_world(world)
+        ok = (world.observe_mask() > 0) & (world.phase == IDLE)[..., None]
+        for m, r in zip(*np.nonzero(ok.sum(axis=2) >= 2), strict=True):
+            if (world.phase[m] == IDLE).sum() > 1:
+                continue  # a joint assignment: checked by the Hungarian test
+            slots = np.flatnonzero(ok[m, r])
+            tasks = world.cand[m, r, slots]
+            job = (world.task_dist[m, tasks, r]
+                   + world.pickup_to_drop[world.t_pickup[m, tasks], world.t_drop[m, tasks]])
+            chosen = job[np.flatnonzero(slots == actions[m, r])[0]]
+            assert chosen == pytest.approx(job.min()), job  # ties may go either way
+            checked += 1
+        world.step(actions)
+    assert checked >= 10
+
+
 def test_same_task_same_step_goes_to_the_shorter_path():
     world = Warehouse(WarehouseConfig(layout="small"))
     shared = np.intersect1d(world.cand[0, 0], world.cand[0, 1])
