@@ -295,7 +295,11 @@ def _sim_source(cfg: DataConfig, split: str) -> ReplayBuffer:
         seeds = [cfg.eval_seed + e for e in range(cfg.eval_episodes)]
     cache = None
     if cfg.cache_dir:
-        name = f"{split}_{cfg.layout}_{cfg.policy}_{cfg.episode_steps}_{seeds[0]}_{len(seeds)}.npz"
+        # The world's whole config is in the key: a changed world (say, task expiry) must not
+        # hand back data collected in the old one.
+        world = _world_fingerprint(cfg.layout, cfg.episode_steps)
+        name = (f"{split}_{cfg.layout}_{cfg.policy}_{cfg.episode_steps}_{seeds[0]}_{len(seeds)}"
+                f"_{world}.npz")
         cache = Path(cfg.cache_dir) / name
         if cache.exists():
             cached = ReplayBuffer.load(cache)
@@ -305,6 +309,18 @@ def _sim_source(cfg: DataConfig, split: str) -> ReplayBuffer:
     if cache is not None:
         buf.save(cache)
     return buf
+
+
+def _world_fingerprint(layout: str, episode_steps: int) -> str:
+    """Short hash of the WarehouseConfig that :func:`collect_sim` runs (seed aside)."""
+    import dataclasses
+    import hashlib
+
+    from sim_world.config import WarehouseConfig
+
+    config = dataclasses.asdict(WarehouseConfig(layout=layout, episode_steps=episode_steps))
+    config.pop("seed")
+    return hashlib.sha1(json.dumps(config, sort_keys=True).encode()).hexdigest()[:10]
 
 
 def _world_layout(layout: str) -> ObservationLayout:

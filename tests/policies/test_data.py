@@ -164,3 +164,21 @@ def test_sim_source_collects_labelled_rows(tmp_path):
     assert list(tmp_path.glob("train_*.npz"))  # cached
     again = D.load_split(cfg, "train")
     np.testing.assert_array_equal(again["obs_self"], buf["obs_self"])
+
+
+def test_sim_cache_is_keyed_by_the_world_config(tmp_path, monkeypatch):
+    pytest.importorskip("pymunk")
+    import dataclasses
+
+    from sim_world.config import TaskConfig
+
+    cfg = D.DataConfig(episodes=1, episode_steps=6, cache_dir=str(tmp_path))
+    D.load_split(cfg, "train")
+    # Another world with the same observation layout: the default patience changes.
+    names = [f.name for f in dataclasses.fields(TaskConfig)]
+    defaults = list(TaskConfig.__init__.__defaults__)
+    defaults[names.index("patience")] = 7
+    monkeypatch.setattr(TaskConfig.__init__, "__defaults__", tuple(defaults))
+    assert TaskConfig().patience == 7
+    D.load_split(cfg, "train")
+    assert len(list(tmp_path.glob("train_*.npz"))) == 2  # collected again, not reused
