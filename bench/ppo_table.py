@@ -70,8 +70,10 @@ def ensure_ssl(args) -> None:
         if not args.train_ssl:
             sys.exit(f"error: {ckpt} missing (run python -m policies.ssl --method {method} "
                      f"--out {ckpt.parent}, or pass --train-ssl)")
+        # One torch thread each: --jobs trainings with torch's default of one thread per core
+        # oversubscribe the cores, and OpenMP's spinning then makes each several times slower.
         missing.append([sys.executable, "-m", "policies.ssl", "--method", method, "--out",
-                        str(ckpt.parent), "--no-progress"])
+                        str(ckpt.parent), "--no-progress", "--set", "threads=1"])
     run_all(missing, args.jobs, Path(args.runs) / "logs")
     still = [cmd[cmd.index("--out") + 1] for cmd in missing
              if not (Path(cmd[cmd.index("--out") + 1]) / "checkpoint.pt").is_file()]
