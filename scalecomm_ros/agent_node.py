@@ -38,7 +38,6 @@ from std_msgs.msg import String
 from policies.runtime import PolicyError, PolicyRuntime, default_policy_path
 from scalecomm_ros.common import (
     LATCHED,
-    LATENT_QOS,
     LATENT_TOPIC,
     RELIABLE,
     RELOAD_TOPIC,
@@ -47,6 +46,7 @@ from scalecomm_ros.common import (
     as_numpy,
     ends_on_shutdown,
     float_array,
+    latent_qos,
     robot_namespace,
 )
 from sim_world.config import WarehouseConfig
@@ -59,7 +59,8 @@ PARAMETERS = {
     "message_mode": ("continuous", "continuous (full unit vector) or token (prototype id only)"),
     "layout": ("small", "warehouse layout the policy must match (preset or YAML path)"),
     "peer_timeout": (5.0, "peers silent this long [s] are masked out"),
-    "peer_wait": (30.0, "lockstep: longest wait for a live peer's previous-step message [s]"),
+    "peer_wait": (10.0, "lockstep: longest wait for a live peer's previous-step message [s] "
+                        "(below the sim's action_timeout, so the action still counts)"),
     "discovery_timeout": (10.0, "longest wait for the sim and peers at start [s]"),
 }
 
@@ -91,13 +92,14 @@ class AgentNode(Node):
                                          self.obs_layout, token=p["message_mode"] == "token")
         self.exit_code = 0
         self.drops = DropCounter(self, "~/dropped")
-        self.latent_pub = self.create_publisher(LatentMessage, LATENT_TOPIC, LATENT_QOS)
+        qos = latent_qos(self.num_robots)
+        self.latent_pub = self.create_publisher(LatentMessage, LATENT_TOPIC, qos)
         self.status_pub = self.create_publisher(String, "~/status", LATCHED)
         self.obs_sub = self.create_subscription(Observation, "observation", self.on_observation,
                                                 RELIABLE)
         self.scan_sub = self.create_subscription(LaserScan, "scan", self.on_scan, SENSOR)
         self.latent_sub = self.create_subscription(LatentMessage, LATENT_TOPIC, self.on_latent,
-                                                   LATENT_QOS)
+                                                   qos)
         self.reload_sub = self.create_subscription(String, RELOAD_TOPIC, self.on_reload, RELIABLE)
         self.action_pub = None  # created once discovery is done: the sim waits for it
         self.live = False  # the action link to the sim is matched: deciding can start

@@ -33,9 +33,18 @@ def robot_namespace(agent_id: int) -> str:
 # Commands and observations must not be lost: reliable, a short queue.
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                       history=HistoryPolicy.KEEP_LAST)
-# Latent messages: reliable, small depth (a stale message is worth little).
-LATENT_QOS = QoSProfile(depth=32, reliability=ReliabilityPolicy.RELIABLE,
-                        history=HistoryPolicy.KEEP_LAST)
+
+
+def latent_qos(num_robots: int) -> QoSProfile:
+    """Latent messages: reliable, keep-last a few steps' worth of the whole fleet's messages.
+
+    Every agent hears every robot's message each step, so a reader's queue fills with
+    ``num_robots`` samples per step; a fixed depth smaller than a few steps of that lets a busy
+    process lose a peer's step-(t-1) message, and lockstep then waits for it (measured: 32
+    agents with depth 32 lost messages and stalled ``peer_wait`` at a time)."""
+    return QoSProfile(depth=max(32, 4 * num_robots), reliability=ReliabilityPolicy.RELIABLE,
+                      history=HistoryPolicy.KEEP_LAST)
+
 # Latched state (KPIs, status): a late subscriber still gets the latest value.
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL,

@@ -86,3 +86,19 @@ def test_realtime_masks_peers_silent_for_longer_than_peer_timeout(make_agent):
     time.sleep(0.15)
     mask, _ = agent.peers_ready(2)
     assert mask.tolist() == [False, False, True]
+
+
+def test_latent_queue_holds_several_steps_of_the_whole_fleet():
+    from scalecomm_ros.common import latent_qos
+
+    # Every agent hears every robot each step: a queue shorter than a few steps' worth drops a
+    # peer's previous-step message in a busy process, and lockstep then stalls waiting for it.
+    assert latent_qos(3).depth >= 32
+    assert latent_qos(32).depth >= 4 * 32
+
+
+def test_agent_gives_up_on_a_peer_before_the_sim_gives_up_on_the_agent():
+    from scalecomm_ros.agent_node import PARAMETERS as AGENT
+    from scalecomm_ros.sim_node import PARAMETERS as SIM
+
+    assert AGENT["peer_wait"][0] < SIM["action_timeout"][0]
