@@ -19,7 +19,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from policies.evaluate_policy import EVAL_SEED, evaluate_policy_file  # noqa: E402
 from sim_world.config import WarehouseConfig  # noqa: E402
-from sim_world.evaluate import run_episodes  # noqa: E402
+from sim_world.evaluate import paired_difference, run_episodes  # noqa: E402
 
 ROWS = ("scratch", "nomsg", "simclr", "moco", "swav", "scalecomm", "token")
 
@@ -29,11 +29,10 @@ def per_episode(run: Path, config: WarehouseConfig, episodes: int) -> np.ndarray
                                                                      episodes)])
 
 
-def interval(diff: np.ndarray) -> str:
-    half = 1.96 * diff.std(ddof=1) / np.sqrt(len(diff))
-    verdict = "above" if diff.mean() - half > 0 else "below" if diff.mean() + half < 0 else "tied"
-    return (f"{diff.mean():+.2f} (95 % CI {diff.mean() - half:+.2f} .. {diff.mean() + half:+.2f}, "
-            f"{verdict})")
+def interval(a: np.ndarray, b: np.ndarray) -> str:
+    mean, low, high = paired_difference(a, b)
+    verdict = "above" if low > 0 else "below" if high < 0 else "tied"
+    return f"{mean:+.2f} (95 % CI {low:+.2f} .. {high:+.2f}, {verdict})"
 
 
 def main(argv=None) -> int:
@@ -59,9 +58,9 @@ def main(argv=None) -> int:
     print(f"| row | mean | minus {args.reference} | minus greedy |")
     print("|---|---|---|---|")
     for row, values in rows.items():
-        versus = "-" if row == args.reference else interval(values - reference)
+        versus = "-" if row == args.reference else interval(values, reference)
         print(f"| {row} | {values.mean():.2f} | {versus} | "
-              f"{interval(values - np.tile(greedy, len(seeds)))} |")
+              f"{interval(values, np.tile(greedy, len(seeds)))} |")
     return 0
 
 

@@ -1,12 +1,13 @@
 """The reference policies on the default ``small`` scenario, and whether it tells them apart.
 
-    python bench/reference_policies.py [--episodes 20] [--seed 0] [--patience 0]
+    python bench/reference_policies.py [--episodes 20] [--seed 0] [--patience 0] [--arrival-rate R]
 
 Runs random, greedy, auction and oracle on the same world seeds (``seed .. seed + episodes - 1``)
 and prints their KPIs as a markdown table, then the two figures the warehouse issue asks for:
 oracle deliveries over random, and greedy's shortfall against the oracle as a paired difference
 (same worlds) with its 95 % confidence interval. ``--patience`` overrides the task deadline
-(0 = tasks never expire) to show what the scenario is without it.
+(0 = tasks never expire) to show what the scenario is without it; ``--arrival-rate`` the task
+rate.
 """
 
 import argparse
@@ -17,7 +18,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_world.config import WarehouseConfig  # noqa: E402
-from sim_world.evaluate import run_episodes  # noqa: E402
+from sim_world.evaluate import paired_difference, run_episodes  # noqa: E402
 
 POLICIES = ("random", "greedy", "auction", "oracle")
 COLUMNS = ("deliveries", "unassigned_pct", "mean_wait_steps", "mean_delivery_steps",
@@ -29,12 +30,16 @@ def main(argv=None) -> int:
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--patience", type=int, help="override TaskConfig.patience")
+    parser.add_argument("--arrival-rate", type=float, help="override TaskConfig.arrival_rate")
     args = parser.parse_args(argv)
     config = WarehouseConfig()
     if args.patience is not None:
         config.tasks.patience = args.patience
+    if args.arrival_rate is not None:
+        config.tasks.arrival_rate = args.arrival_rate
     per_episode = {}
-    print(f"small, patience {config.tasks.patience}, {args.episodes} episodes "
+    print(f"small, patience {config.tasks.patience}, arrival rate {config.tasks.arrival_rate}, "
+          f"{args.episodes} episodes "
           f"(world seeds {args.seed}..{args.seed + args.episodes - 1}), mean ± sd\n")
     print("| policy | " + " | ".join(COLUMNS) + " |")
     print("|---" * (len(COLUMNS) + 1) + "|")
@@ -46,10 +51,10 @@ def main(argv=None) -> int:
     deliveries = {name: per_episode[name]["deliveries"] for name in POLICIES}
     gain = deliveries["oracle"].mean() / deliveries["random"].mean() - 1
     diff = deliveries["oracle"] - deliveries["greedy"]
-    half_width = 1.96 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+    mean, low, high = paired_difference(deliveries["oracle"], deliveries["greedy"])
     print(f"\noracle over random: {gain:+.1%} (goal >= +30 %)")
-    print(f"oracle - greedy, paired over the same worlds: {diff.mean():+.2f} deliveries "
-          f"(95 % CI {diff.mean() - half_width:+.2f} .. {diff.mean() + half_width:+.2f}); "
+    print(f"oracle - greedy, paired over the same worlds: {mean:+.2f} deliveries "
+          f"(95 % CI {low:+.2f} .. {high:+.2f}); "
           f"greedy = {deliveries['greedy'].mean() / deliveries['oracle'].mean():.1%} of oracle; "
           f"oracle ahead in {int((diff > 0).sum())}, tied in {int((diff == 0).sum())}, "
           f"behind in {int((diff < 0).sum())} of {len(diff)} worlds")

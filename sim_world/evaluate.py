@@ -43,6 +43,14 @@ def summarise(kpis: list[dict]) -> dict[str, dict[str, float]]:
                 "std": float(np.std([e[k] for e in kpis]))} for k in kpis[0]}
 
 
+def paired_difference(a, b) -> tuple[float, float, float]:
+    """Mean of ``a - b`` over paired episodes (same worlds) and its 95 % confidence interval
+    (normal approximation): (mean, low, high)."""
+    diff = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
+    half = 1.96 * diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+    return float(diff.mean()), float(diff.mean() - half), float(diff.mean() + half)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policy", choices=sorted(POLICIES), default="greedy")

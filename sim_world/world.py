@@ -395,10 +395,9 @@ class Warehouse:
             self._velocity_cmd[:, rows] = cmd
             for stepper in steppers:
                 stepper.step(dt)
-            state = self._body_state[:, rows]  # fancy indexing: a copy
             old = self.pos
-            self.pos = state[..., :2].copy()
-            self.vel = state[..., 2:].copy()
+            self.pos = self._body_state[:, rows, :2]  # fancy indexing: fresh arrays
+            self.vel = self._body_state[:, rows, 2:]
             step = self.pos - old
             moved = np.sqrt(np.einsum("mrk,mrk->mr", step, step))
             self.distance += moved
