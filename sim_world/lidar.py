@@ -369,7 +369,8 @@ class Lidar:
         noise += ranges
         np.minimum(noise, range_max, out=noise)
         np.maximum(noise, np.float32(cfg.range_min), out=noise)
-        return np.where(ranges >= range_max, ranges, noise)
+        np.copyto(noise, ranges, where=ranges >= range_max)  # no hit: stays exactly range_max
+        return noise
 
 
 def reference_scan(
