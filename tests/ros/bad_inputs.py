@@ -22,6 +22,11 @@ def unit(n):
     return [1.0 / math.sqrt(n)] * n
 
 
+# A realtime agent accepts peers up to 10 steps behind; this is always beyond that, and main()
+# waits until the sim is far enough along for it to be a real step number.
+STALE_BY = 20
+
+
 def latents(step):
     """(reason the agent should count, message) pairs."""
     def msg(agent_id=1, step=step, latent=None, proto=-1):
@@ -36,7 +41,7 @@ def latents(step):
         ("latent_not_unit", msg(latent=[0.5] * 32)),
         ("unknown_agent", msg(agent_id=57)),
         ("own_agent_id", msg(agent_id=0)),
-        ("stale_step", msg(step=max(0, step - 50))),
+        ("stale_step", msg(step=step - STALE_BY)),
         ("future_step", msg(step=step + 100)),
         ("bad_prototype_id", msg(latent=[], proto=999)),
     ]
@@ -81,7 +86,7 @@ def main() -> int:
             "obs": node.create_publisher(Observation, "/amr_0/observation", RELIABLE),
             "action": node.create_publisher(Action, "/amr_0/action", RELIABLE)}
     deadline = time.monotonic() + 60
-    while latest.get("step", 0) < 5 and time.monotonic() < deadline:
+    while latest.get("step", 0) < STALE_BY and time.monotonic() < deadline:
         rclpy.spin_once(node, timeout_sec=0.1)
     while any(p.get_subscription_count() == 0 for p in pubs.values()):
         rclpy.spin_once(node, timeout_sec=0.1)
