@@ -34,6 +34,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -74,6 +76,15 @@ def _is_agent(pid: int) -> bool:
     return b" agent " in cmd or b" agents " in cmd
 
 
+def whole_fleet(agent_rss: list[float], processes: int) -> list[float] | None:
+    """The agent processes' RSS sample if it covers all ``processes`` of them, else None: while
+    the fleet starts or ends, a host missing (or one that just exited, read as 0 MB) would
+    read as memory freed."""
+    if len(agent_rss) != processes or min(agent_rss, default=0.0) <= 0.0:
+        return None
+    return agent_rss
+
+
 def _policy(layout: str, folder: Path) -> Path:
     from policies.runtime import export_untrained_policy
     from sim_world.config import WarehouseConfig
@@ -105,13 +116,16 @@ def run_once(robots, per_process, mode, steps, folder, executor="events", soak_r
         cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
     )
     rss: list[float] = []
+    processes = math.ceil(robots / per_process)
     started = time.monotonic()
     while proc.poll() is None:
         time.sleep(1.0)
-        agent_rss = [_rss_mb(k) for k in child_pids(proc.pid) if _is_agent(k)]
-        if agent_rss:
-            rss = agent_rss
-        if soak_rss is not None and agent_rss:
+        agent_rss = whole_fleet([_rss_mb(k) for k in child_pids(proc.pid) if _is_agent(k)],
+                                processes)  # fmt: skip
+        if agent_rss is None:
+            continue
+        rss = agent_rss
+        if soak_rss is not None:
             soak_rss.append((time.monotonic() - started, sum(agent_rss)))
     report = json.loads(out.read_text()) if out.exists() else {}
     row = summarise(report, robots, per_process, mode, steps, rss)
@@ -218,15 +232,51 @@ def soak(args, folder: Path) -> int:
     warm = [r for t, r in rss if t >= 60.0]
     growth = 100.0 * (warm[-1] / warm[0] - 1.0) if len(warm) > 1 else None
     windows = [s for s in report.get("sim_status", []) if s.get("round_trip_ms_p99")]
+    # The episode's last window is a second or two long; its p99 is of a handful of samples.
+    full = [w for w in windows if w.get("window_s", 0.0) >= 5.0]
+    if args.soak_out:
+        write_soak(Path(args.soak_out), row, rss, series, windows)
     print(
         f"\nsoak: {robots} robots, {args.hosts[0]} hosts, {args.soak:g} s realtime at 10 Hz: "
         f"agent RSS {warm[0] if warm else 0:.0f} MB at 60 s -> {warm[-1] if warm else 0:.0f} MB "
         f"at the end ({_fmt(growth, '+.1f')} %); missed actions after the first 30 s: {after}; "
         "round trip p99 per 10 s window, first / last: "
-        f"{_fmt(windows[1]['round_trip_ms_p99'] if len(windows) > 1 else None)} / "
-        f"{_fmt(windows[-1]['round_trip_ms_p99'] if windows else None)} ms"
+        f"{_fmt(full[1]['round_trip_ms_p99'] if len(full) > 1 else None)} / "
+        f"{_fmt(full[-1]['round_trip_ms_p99'] if full else None)} ms"
     )
     return 0
+
+
+def write_soak(out: Path, row: dict, rss: list, series: list, windows: list) -> None:
+    """``<out>.json`` (the row and every series) and ``<out>.png``: agent memory, round-trip p99
+    per 10 s window and missed actions over the soak, so growth or a queue building up shows."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"row": row, "agent_rss_mb": rss, "series": series, "windows": windows}
+    out.with_suffix(".json").write_text(json.dumps(payload))
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    axes[0].plot([t for t, _ in rss], [m for _, m in rss])
+    axes[0].set_ylabel("agent RSS [MB]")
+    axes[0].set_ylim(bottom=0)
+    ends = np.cumsum([w["window_s"] for w in windows])
+    axes[1].step(ends, [w["round_trip_ms_p99"] for w in windows], where="post")
+    axes[1].set_ylabel("round trip p99 [ms]")
+    axes[1].set_ylim(bottom=0)
+    axes[2].plot([t for t, _, _ in series], [m for _, _, m in series])
+    axes[2].set_ylabel("missed actions")
+    axes[2].set_ylim(bottom=0)
+    axes[2].set_xlabel("wall time [s] (RSS: since launch; the others: since step 0)")
+    fig.suptitle(
+        f"soak: {row['robots']} robots, {row['processes']} hosts, realtime 10 Hz, "
+        f"{row['steps']} steps"
+    )
+    fig.tight_layout()
+    fig.savefig(out.with_suffix(".png"), dpi=110)
+    plt.close(fig)
 
 
 def main(argv=None) -> int:
@@ -237,6 +287,11 @@ def main(argv=None) -> int:
     parser.add_argument("--modes", nargs="+", default=["lockstep", "realtime"])
     parser.add_argument("--executor", choices=("events", "single"), default="events")
     parser.add_argument("--soak", type=float, help="one realtime run of this many seconds")
+    parser.add_argument(
+        "--soak-out",
+        default="docs/soak",
+        help="the soak's series and plot: <soak-out>.json, <soak-out>.png ('' = none)",
+    )
     parser.add_argument("--json", help="also write the rows as JSON")
     parser.add_argument("--unsigned", action="store_true", help="run without a fleet key")
     args = parser.parse_args(argv)
