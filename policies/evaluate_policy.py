@@ -322,9 +322,10 @@ def per_world_deliveries(
 
 
 def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) -> str:
-    """Every row minus SCALE-COMM and minus the best no-message row, paired by (seed, world),
-    with 95 % confidence intervals; a row is above/below another only if the interval excludes
-    zero."""
+    """Every row minus SCALE-COMM, minus the best no-message row and minus the auction (the
+    decentralised rule a learned policy must beat: it talks too, in explicit bids), paired by
+    (seed, world), with 95 % confidence intervals; a row is above/below another only if the
+    interval excludes zero."""
     from sim_world.evaluate import paired_difference
 
     values = per_world_deliveries(reference, learned)
@@ -343,14 +344,15 @@ def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) 
     lines = [
         f"Paired by (training seed, world); the best no-message row is **{best}**.",
         "",
-        "| row | mean | minus scalecomm (95 % CI) | minus best no-message (95 % CI) |",
-        "|---|---|---|---|",
+        "| row | mean | minus scalecomm (95 % CI) | minus best no-message (95 % CI) "
+        "| minus auction (95 % CI) |",
+        "|---|---|---|---|---|",
     ]
     labels = dict(REFERENCE_ROWS + LEARNED_ROWS)
     for row in [k for k, _ in REFERENCE_ROWS + LEARNED_ROWS if k in values]:
         lines.append(
             f"| {labels[row]} | {values[row].mean():.2f} | {versus(row, 'scalecomm')} | "
-            f"{versus(row, best)} |"
+            f"{versus(row, best)} | {versus(row, 'auction')} |"
         )
     return "\n".join(lines) + "\n"
 
