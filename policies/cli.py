@@ -332,12 +332,22 @@ def eval_main(argv: Sequence[str] | None = None, prog: str = "scalecomm eval") -
     parser.add_argument(
         "--mask-peers", action="store_true", help="--policy files: no robot hears a peer"
     )
+    parser.add_argument(
+        "--threads",
+        type=count(),
+        default=1,
+        help="torch threads (default 1: the policies are small; two evaluations at one thread "
+        "per core shared two cores at 145 s per run, at one thread each at 3.5 s)",
+    )
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if not args.runs and not args.policy:
         parser.error("give --runs DIR and/or --policy FILE")
 
     def body() -> int:
+        import torch
+
+        torch.set_num_threads(args.threads)
         world = WarehouseConfig.from_dict(world_overrides(args))
         for path in args.policy:
             kpis = ev.evaluate_policy_file(

@@ -82,6 +82,10 @@ BAD_COMMANDS = {
         [*CLI, "eval", "--steps", "-5", "--policy", SHIPPED, "--scenario", "shared-queue"],
         "must be >= 1",
     ),
+    "eval zero threads": (
+        [*CLI, "eval", "--threads", "0", "--policy", SHIPPED, "--scenario", "shared-queue"],
+        "must be >= 1",
+    ),
     "ppo negative iterations": ([*CLI, "ppo", "--iterations", "-1"], "must be >= 1"),
     "ppo resume without out": ([*CLI, "ppo", "--resume"], "--resume needs --out"),
     "table rows asked for only": (
