@@ -141,8 +141,8 @@ def table(runs: dict, envs=FIGURE_ENVS) -> str:
     """Markdown table of final scores beside the paper's numbers."""
     lines = [
         "| benchmark | method | seeds | final score (mean ± 95 % CI) | paper | vs SCALE-COMM | "
-        "first step >= 99 % (per seed) |",
-        "|---|---|---|---|---|---|---|",
+        "first step >= 99 % (per seed) | final score per seed |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for env in envs:
         if env not in runs:
@@ -162,6 +162,7 @@ def table(runs: dict, envs=FIGURE_ENVS) -> str:
             score = f"{m:.1f} (one seed: no CI)" if math.isnan(h) else f"{m:.1f} ± {h:.1f}"
             lines.append(
                 f"| {env} ({b.label}) | {LABELS[method]} | {len(scores)} | {score} | "
-                f"{PAPER.get(env, {}).get(method, '')} | {vs} | {reach} |"
+                f"{PAPER.get(env, {}).get(method, '')} | {vs} | {reach} | "
+                f"{', '.join(f'{x:.1f}' for x in scores)} |"
             )
     return "\n".join(lines) + "\n"

@@ -94,7 +94,10 @@ def test_figure_and_table_from_runs(tmp_path, capsys):
     runs = load_runs(tmp_path)
     assert final_scores(runs["find-goal"]["scalecomm"], "find-goal") == [110.0, 111.0, 112.0]
     text = table(runs)
-    assert "| find-goal (episode length) | AEComm | 3 | 301.7 ± 1.7 | ~ 215 | worse |" in text
+    assert (
+        "| find-goal (episode length) | AEComm | 3 | 301.7 ± 1.7 | ~ 215 | worse |  | "
+        "301.0, 301.7, 302.3 |" in text  # each seed's final score beside the mean
+    )
     assert (
         "| tj-easy (success rate (%)) | no communication | 3 | 83.0 ± 0.0 |  | n/a | 20, 20, 20 |"
         in text
