@@ -77,7 +77,7 @@ bench-shared-queue: setup
 # The paper's benchmark figure: Traffic-Junction, Predator-Prey, Find-Goal x 6 communication
 # methods x 5 seeds (about 6 hours on one core; resumes where it stopped).
 bench-marl: setup
-	$(PY) bench/marl_figure.py --runs runs/marl --out docs/marl_benchmarks.png --table runs/marl/table.md
+	$(PY) bench/marl_figure.py --backend ray --runs runs/marl --out docs/marl_benchmarks.png --table runs/marl/table.md
 
 lint: setup
 	$(PY) -m ruff check .
