@@ -49,15 +49,15 @@ def run(name: str, policy, episodes: int) -> float:
     return b.scale * float(np.mean([s[b.metric] for s in done.values()]))
 
 
-def random_policy(env, rng):
+def random_policy(env, rng) -> np.ndarray:
     return rng.integers(0, env.num_actions, size=(env.num_envs, env.num_agents))
 
 
-def all_gas(env, rng):
+def all_gas(env, rng) -> np.ndarray:
     return np.full((env.num_envs, env.num_agents), GAS)
 
 
-def central_yield(env, rng):
+def central_yield(env, rng) -> np.ndarray:
     actions = np.full((env.num_envs, env.num_agents), BRAKE)
     loc = env.locations()
     for e in range(env.num_envs):
@@ -85,7 +85,7 @@ def _towards(delta: np.ndarray, moves: np.ndarray, rng) -> np.ndarray:
     return np.argmax(score, axis=-1)
 
 
-def chase_visible(env, rng):
+def chase_visible(env, rng) -> np.ndarray:
     actions = random_policy(env, rng)
     for p in range(env.config.num_prey):
         delta = env.prey[:, p][:, None, :] - env.pred  # (E, N, 2)
@@ -96,7 +96,7 @@ def chase_visible(env, rng):
     return actions
 
 
-def slots(env, rng):
+def slots(env, rng) -> np.ndarray:
     E, N = env.num_envs, env.num_agents
     targets = np.zeros((E, N, 2), dtype=np.int64)
     neighbours = np.array([(1, 0), (-1, 0), (0, 1), (0, -1)])
@@ -107,7 +107,7 @@ def slots(env, rng):
     return _towards(targets - env.pred, PP_MOVES, rng)
 
 
-def greedy_visible(env, rng):
+def greedy_visible(env, rng) -> np.ndarray:
     actions = random_policy(env, rng)
     delta = env.goal[:, None, :] - env.pos
     seen = (np.abs(delta) <= env.config.view // 2).all(-1)

@@ -36,7 +36,7 @@ class WholeStateTrafficJunction(BatchedTrafficJunction):
         self.own_dim = self.obs_dim
         self.obs_dim = self.own_dim + OWN * self.num_agents
 
-    def observe(self):
+    def observe(self) -> np.ndarray:
         full, self.obs_dim = self.obs_dim, self.own_dim
         own = super().observe()
         self.obs_dim = full

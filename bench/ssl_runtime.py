@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -29,7 +30,7 @@ from policies.ssl import SSLConfig  # noqa: E402
 from policies.ssl_methods import METHODS, Batch, batch_pairs, build_method  # noqa: E402
 
 
-def stepper(name: str, cfg: SSLConfig, buffer, flat: torch.Tensor):
+def stepper(name: str, cfg: SSLConfig, buffer, flat: torch.Tensor) -> Callable[[int], None]:
     """A function that runs ``n`` training steps of method ``name``."""
     torch.manual_seed(0)
     rng = np.random.default_rng(0)

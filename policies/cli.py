@@ -20,6 +20,7 @@ import shlex
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING, NoReturn
 
 from policies.grid import add_grid_arguments
 from sim_world.arguments import count  # noqa: F401 - the verbs' argparse type, re-exported
@@ -27,11 +28,15 @@ from sim_world.config import WarehouseConfig, world_config
 from sim_world.config_io import config_from_dict, config_to_dict, load_config
 from sim_world.layout import LayoutError
 
+if TYPE_CHECKING:
+    from policies.ssl import SSLConfig
+    from policies.train_config import TrainConfig
+
 
 class OneLineParser(argparse.ArgumentParser):
     """argparse with its complaints as one ``error:`` line (exit code 2), not usage + error."""
 
-    def error(self, message: str):
+    def error(self, message: str) -> NoReturn:
         print(f"error: {message}", file=sys.stderr)
         raise _ArgumentsDone(2)
 
@@ -137,7 +142,7 @@ def add_ssl_arguments(parser: argparse.ArgumentParser) -> None:
     add_world_arguments(parser)
 
 
-def ssl_config_from_args(args: argparse.Namespace, extra: Sequence[str] = ()):
+def ssl_config_from_args(args: argparse.Namespace, extra: Sequence[str] = ()) -> SSLConfig:
     from policies.ssl import ABLATIONS, SSLConfig
 
     overrides = list(extra)
@@ -325,7 +330,7 @@ def train_parser(prog: str = "scalecomm train") -> argparse.ArgumentParser:
     return parser
 
 
-def train_config_from_args(args: argparse.Namespace):
+def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
     from policies.benchmarks import EVAL_EVERY, ITERATIONS, PROTOCOL
     from policies.train_config import make_config
 

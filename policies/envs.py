@@ -16,13 +16,17 @@ replaced (``grid`` overrides, e.g. ``{"vision": 1}``). Both speak the batched-en
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from sim_world.config import WarehouseConfig
 from sim_world.marl import BENCHMARKS, benchmark
 from sim_world.obs_layout import ObservationLayout, observation_layout_of
+
+if TYPE_CHECKING:
+    from sim_world.env import BatchedWarehouseEnv
+    from sim_world.marl.core import BatchedGridEnv
 
 WAREHOUSE = "warehouse"
 ENVS = (WAREHOUSE, *BENCHMARKS)
@@ -64,7 +68,7 @@ class EnvSpec:
     grid: dict[str, Any] = field(default_factory=dict)
     """The grid level's config overrides."""
 
-    def make(self, num_envs: int, seed: int):
+    def make(self, num_envs: int, seed: int) -> BatchedWarehouseEnv | BatchedGridEnv:
         """A batched env of ``num_envs`` copies whose episodes draw from ``seed``."""
         if self.kind == "warehouse":
             from sim_world.env import BatchedWarehouseEnv

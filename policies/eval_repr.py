@@ -94,7 +94,9 @@ class RawObservation(nn.Module):
         return x, F.normalize(x, dim=1)
 
 
-def reference_metrics(eval_buf, base: SSLConfig, seed: int, metric_seed: int, probe_fraction):
+def reference_metrics(
+    eval_buf, base: SSLConfig, seed: int, metric_seed: int, probe_fraction: float
+) -> dict[str, dict[str, float]]:
     """The control rows: an untrained encoder (initialised with ``seed``), the raw observation,
     and cross-agent retrieval by the features every robot of a step shares (the other columns of
     that row are NaN: it is not a representation)."""

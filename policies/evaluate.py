@@ -32,7 +32,9 @@ class EagerActor:
         self.policy = policy.eval()
         self.message_dim, self.state_dim = policy.message_dim, policy.state_dim
 
-    def step(self, obs, prev_sent, msg_valid, state, start):
+    def step(
+        self, obs, prev_sent, msg_valid, state, start
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = policy_step(self.policy, obs, prev_sent, msg_valid, state, start, execute=True)
         return out.logits, out.sent, out.state
 
@@ -45,7 +47,9 @@ class FileActor:
         self.runtime = runtime
         self.message_dim, self.state_dim = runtime.message_dim, runtime.state_dim
 
-    def step(self, obs, prev_sent, msg_valid, state, start):
+    def step(
+        self, obs, prev_sent, msg_valid, state, start
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         from policies.policy import peer_table
 
         E, N, _ = obs.shape

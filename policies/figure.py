@@ -45,7 +45,7 @@ def load_runs(root: str | Path, envs=FIGURE_ENVS, methods=METHODS) -> dict:
     return runs
 
 
-def eval_curve(histories: list[list[dict]], env: str):
+def eval_curve(histories: list[list[dict]], env: str) -> tuple[np.ndarray, np.ndarray]:
     """(learning steps, per-seed values (S, K)) at the evaluations every seed has."""
     b = benchmark(env)
     key = f"eval/{b.metric}"

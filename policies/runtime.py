@@ -35,7 +35,9 @@ def default_policy_path() -> Path:
     return DEFAULT_POLICY
 
 
-def resolve_policy(path, layout: ObservationLayout, layout_name: str = "", folder=None):
+def resolve_policy(
+    path, layout: ObservationLayout, layout_name: str = "", folder=None
+) -> PolicyRuntime:
     """The policy file an agent runs: ``path`` checked against ``layout``, or with no path the
     shipped policy whose layout equals it (:func:`policies.export.find_default_policy`).
     Raises :class:`PolicyError` in one line that says what to do next."""

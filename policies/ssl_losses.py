@@ -44,7 +44,8 @@ def cross_agent_contrast(
         m: (B, d) unit messages m_i of the batch rows.
         z: (B, d) unit target embeddings z_k of the same rows (row k of ``z`` belongs to row k of
             ``m``); the diagonal (k = i) is left out of the denominator.
-        anchor, peer: (P,) int64 row indices of the pairs (i, j), same episode and step, i != j.
+        anchor: (P,) int64 row indices i of the pairs (i, j): same episode and step, i != j.
+        peer: (P,) int64 row indices j of the same pairs.
         tau: temperature.
         exclude: (rows, columns) pairs left out of the denominator as well, e.g. the same
             robot's adjacent steps, which the temporal terms pull towards the anchor.
@@ -72,6 +73,7 @@ def queue_info_nce(
         query: (B, d) unit vectors (m for L_KNN, g(m_i^t) for L_CPC).
         positive: (B, d) unit vectors (z+ for L_KNN, z_i^{t+k} for L_CPC).
         queue: (Q, d) unit vectors, the memory M.
+        tau: temperature.
         include_positive: add exp(sim(q, z+)/tau) to the denominator (MoCo); the paper's L_KNN
             and L_CPC sum over M only.
         reduction: "mean" or "none" (per-row losses).
@@ -113,6 +115,9 @@ def sinkhorn_knopp(scores: Tensor, eps: float = 0.05, iters: int = 3) -> Tensor:
 
     Args:
         scores: (..., B, P) similarities between B samples and P prototypes.
+        eps: entropy temperature; smaller is closer to a hard assignment.
+        iters: alternating row / column normalisations.
+
     Returns:
         (..., B, P) codes q; every row sums to 1 and, at convergence, every column to B / P.
     """

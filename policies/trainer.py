@@ -52,6 +52,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -61,6 +62,9 @@ from policies.methods import AuxBatch
 from policies.policy import CommPolicy
 from policies.rollout import Rollout, Runner, collect_rollout, masked_log_probs
 from policies.train_config import TRAIN_SEED_STRIDE, TrainConfig
+
+if TYPE_CHECKING:
+    from policies.checkpoint import TrainState
 
 # --------------------------------------------------------------------------- advantages
 
@@ -78,10 +82,16 @@ def smdp_gae(
     """Semi-MDP GAE over each agent column's decision steps (see the module docstring).
 
     Args:
-        rewards, values, ended, decision: (T, K) per agent column; values matter at decisions.
-            ``ended[t]``: the column's trajectory ended with step t (terminal, no bootstrap).
-        next_values, next_decision: (K,) V of the observation after the rollout, and whether
-            that observation is a decision step (then it bootstraps the last segment).
+        rewards: (T, K) per agent column.
+        values: (T, K) V per agent column; they matter at decisions only.
+        ended: (T, K); ``ended[t]``: the column's trajectory ended with step t (terminal, no
+            bootstrap).
+        decision: (T, K) whether the column decides at step t.
+        next_values: (K,) V of the observation after the rollout.
+        next_decision: (K,) whether that observation is a decision step (then it bootstraps
+            the last segment).
+        gamma: discount per env step.
+        lam: GAE lambda.
 
     Returns:
         advantages (T, K), returns = advantages + values (T, K), and ``trainable`` (T, K):
@@ -551,7 +561,9 @@ def env_rate(spec) -> float:
     return replace(benchmark(spec.name).config, **spec.grid).add_rate
 
 
-def train(cfg: TrainConfig, out: str | Path | None = None, resume: bool = False, command: str = ""):
+def train(
+    cfg: TrainConfig, out: str | Path | None = None, resume: bool = False, command: str = ""
+) -> TrainState:
     """Train (or, with ``resume``, continue ``out/checkpoint.pt`` up to ``cfg.iterations``);
     returns the run's :class:`~policies.checkpoint.TrainState`."""
     from policies import checkpoint as ck

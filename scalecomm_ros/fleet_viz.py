@@ -86,7 +86,9 @@ def yaw_quaternion(yaw: float) -> tuple[float, float]:
     return math.sin(yaw / 2), math.cos(yaw / 2)
 
 
-def occupancy_grid(layout, resolution: float = MAP_RESOLUTION_M, border: float = MAP_BORDER_M):
+def occupancy_grid(
+    layout, resolution: float = MAP_RESOLUTION_M, border: float = MAP_BORDER_M
+) -> OccupancyGrid:
     """The static layout as an OccupancyGrid in ``map``: 100 where a cell's centre lies in a
     shelf or a wall (everything outside the floor), 0 elsewhere. Row-major from the cell at
     ``origin`` (the lower-left corner of the floor minus ``border``), as nav_msgs defines it."""

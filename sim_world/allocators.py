@@ -93,7 +93,7 @@ class RandomAllocator(Allocator):
 
     name = "random"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         ok = _open_slots(world)
         allowed = np.concatenate([ok, np.ones(ok.shape[:-1] + (1,), dtype=bool)], axis=-1)
         scores = np.where(allowed, self.rng.random(allowed.shape), -1.0)
@@ -105,7 +105,7 @@ class GreedyAllocator(Allocator):
 
     name = "greedy"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         return greedy_from_mask(world.observe_mask(), world.phase == IDLE)
 
 
@@ -121,7 +121,7 @@ class JobAllocator(Allocator):
 
     name = "job"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         ok = _open_slots(world)
         world_ix = np.arange(world.num_worlds)[:, None, None]
         robot_ix = np.arange(world.num_robots)[None, :, None]
@@ -139,7 +139,7 @@ class AuctionAllocator(Allocator):
 
     name = "auction"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         ok = _unclaimed_slots(world)
         actions = np.full(ok.shape[:2], world.K, dtype=np.int64)
         for m in range(world.num_worlds):
@@ -180,7 +180,7 @@ class OracleAllocator(Allocator):
 
     name = "oracle"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         ok = _unclaimed_slots(world)
         actions = np.full(ok.shape[:2], world.K, dtype=np.int64)
         for m in range(world.num_worlds):
@@ -205,7 +205,7 @@ class PlannerAllocator(Allocator):
 
     name = "planner"
 
-    def act_world(self, world):
+    def act_world(self, world) -> np.ndarray:
         if not world.race:
             # Arbitrated claims: a job expires unless it is assigned in time, so holding it back
             # for a busy robot loses it; what is left is the myopic oracle's assignment.

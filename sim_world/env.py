@@ -13,6 +13,7 @@ from pettingzoo import ParallelEnv
 
 from sim_world.batched import StepResult
 from sim_world.config import WarehouseConfig
+from sim_world.obs_layout import ObservationLayout
 from sim_world.world import Warehouse
 
 
@@ -57,20 +58,22 @@ class WarehouseEnv(ParallelEnv):
         self.render_mode = render_mode
 
     @property
-    def obs_layout(self):
+    def obs_layout(self) -> ObservationLayout:
         return self.world.obs_layout
 
     @property
     def num_drop_offs(self) -> int:
         return len(self.world.drops)
 
-    def observation_space(self, agent):
+    def observation_space(self, agent: str) -> spaces.Dict:
         return self._obs_space
 
-    def action_space(self, agent):
+    def action_space(self, agent: str) -> spaces.Discrete:
         return self._act_space
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, dict], dict[str, dict]]:
         self.world.reset([self.config.seed if seed is None else seed])
         self.agents = list(self.possible_agents)
         obs = self._split(self.world.observe())
@@ -84,7 +87,7 @@ class WarehouseEnv(ParallelEnv):
         }
 
     @staticmethod
-    def _agent_labels(labels, i):
+    def _agent_labels(labels: dict[str, np.ndarray], i: int) -> dict[str, bool | int]:
         return {k: (bool(v[0, i]) if v.dtype == bool else int(v[0, i])) for k, v in labels.items()}
 
     def joint_action(self, actions: dict) -> np.ndarray:
@@ -115,7 +118,7 @@ class WarehouseEnv(ParallelEnv):
             joint[i] = int(a)
         return joint
 
-    def step(self, actions: dict):
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("episode is over; call reset()")
         result = self.world.step(self.joint_action(actions)[None])
@@ -142,12 +145,12 @@ class WarehouseEnv(ParallelEnv):
             self.agents = []
         return obs, rewards, terminations, truncations, infos
 
-    def render(self):
+    def render(self) -> np.ndarray:
         from sim_world.render import render_frame
 
         return render_frame(self.world)
 
-    def close(self):
+    def close(self) -> None:
         pass
 
 

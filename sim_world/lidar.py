@@ -92,18 +92,16 @@ class LidarConfig:
 class Lidar:
     """Vectorised LiDAR for one static layout of axis-aligned boxes, seen by circular robots.
 
-    Parameters
-    ----------
-    config : LidarConfig
-        Beam geometry, ranges and noise.
-    boxes : np.ndarray, shape (S, 4)
-        Static boxes ``[xmin, ymin, xmax, ymax]`` [m]: shelf blocks and the outer walls.
-    robot_radius : float
-        Radius of every robot's circle [m].
+    Args:
+        config (LidarConfig):
+            Beam geometry, ranges and noise.
+        boxes (np.ndarray, shape (S, 4)):
+            Static boxes ``[xmin, ymin, xmax, ymax]`` [m]: shelf blocks and the outer walls.
+        robot_radius (float):
+            Radius of every robot's circle [m].
 
-    Notes
-    -----
-    :meth:`scan` reuses scratch buffers between calls, so use one instance per thread.
+    Note:
+        :meth:`scan` reuses scratch buffers between calls, so use one instance per thread.
     """
 
     def __init__(self, config: LidarConfig, boxes: np.ndarray, robot_radius: float):
@@ -147,21 +145,20 @@ class Lidar:
     ) -> np.ndarray:
         """Range scan from every robot's centre.
 
-        Parameters
-        ----------
-        positions : np.ndarray, shape (..., R, 2)
-            Robot centres [m]. Leading dimensions are separate worlds sharing the static layout;
-            a robot sees the robots of its own world only.
-        headings : np.ndarray, shape (..., R)
-            Robot headings in the world frame [rad].
-        rng : np.random.Generator, optional
-            Source of range noise; without it (or with ``noise_std == 0``) ranges are exact.
+        Args:
+            positions (np.ndarray, shape (..., R, 2)):
+                Robot centres [m]. Leading dimensions are separate worlds sharing the static layout;
+                a robot sees the robots of its own world only.
+            headings (np.ndarray, shape (..., R)):
+                Robot headings in the world frame [rad].
+            rng (np.random.Generator, optional):
+                Source of range noise; without it (or with ``noise_std == 0``) ranges are exact.
 
-        Returns
-        -------
-        np.ndarray, shape (..., R, beams), float32
-            Ranges [m]. A beam that hits nothing within ``range_max`` reads ``range_max``, also
-            with noise; returns get the noise and are then clipped to ``[range_min, range_max]``.
+        Returns:
+            np.ndarray, shape (..., R, beams), float32:
+                Ranges [m]. A beam that hits nothing within ``range_max`` reads ``range_max``,
+                also with noise; returns get the noise and are then clipped to
+                ``[range_min, range_max]``.
         """
         positions = np.ascontiguousarray(positions, dtype=np.float64)
         headings = np.asarray(headings, dtype=np.float64)
@@ -224,16 +221,14 @@ class Lidar:
     def pool(self, ranges: np.ndarray) -> np.ndarray:
         """Min-pool a scan into the bins the policy sees.
 
-        Parameters
-        ----------
-        ranges : np.ndarray, shape (..., beams)
-            Ranges [m] as returned by :meth:`scan`.
+        Args:
+            ranges (np.ndarray, shape (..., beams)):
+                Ranges [m] as returned by :meth:`scan`.
 
-        Returns
-        -------
-        np.ndarray, shape (..., bins), float32
-            Nearest range in each run of ``beams // bins`` consecutive beams (bin 0 starts at
-            beam 0, straight behind the robot), divided by ``range_max``, in ``[0, 1]``.
+        Returns:
+            np.ndarray, shape (..., bins), float32:
+                Nearest range in each run of ``beams // bins`` consecutive beams (bin 0 starts at
+                beam 0, straight behind the robot), divided by ``range_max``, in ``[0, 1]``.
         """
         cfg = self.config
         ranges = np.asarray(ranges)
@@ -253,26 +248,24 @@ class Lidar:
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]:
         """Box faces and other robots that each robot may see, faces first.
 
-        Parameters
-        ----------
-        positions : np.ndarray, shape (..., R, 2)
-            Robot centres [m].
-        centres : np.ndarray, shape (N,), complex
-            The same centres as ``x + iy`` [m], worlds flattened.
-        to_beam_frame : np.ndarray, shape (N,), complex
-            ``exp(-i * world angle of beam 0)`` per robot.
+        Args:
+            positions (np.ndarray, shape (..., R, 2)):
+                Robot centres [m].
+            centres (np.ndarray, shape (N,), complex):
+                The same centres as ``x + iy`` [m], worlds flattened.
+            to_beam_frame (np.ndarray, shape (N,), complex):
+                ``exp(-i * world angle of beam 0)`` per robot.
 
-        Returns
-        -------
-        robot : np.ndarray, shape (M,), int
-            Flat index of the robot that sees each obstacle.
-        first, width : np.ndarray, shape (M,)
-            The obstacle covers the directions ``first .. first + width`` [rad] counted from the
-            robot's beam 0; ``first`` is in ``[-3 pi / 2, pi]`` and ``width`` below ``pi``.
-        coeff : np.ndarray, shape (M,), complex
-            ``coeff * beam_table[k]`` gives the hit formula's terms for beam ``k``.
-        n_faces : int
-            The first ``n_faces`` obstacles are box faces, the rest robots.
+        Returns:
+            robot (np.ndarray, shape (M,), int):
+                Flat index of the robot that sees each obstacle.
+            first, width (np.ndarray, shape (M,)):
+                The obstacle covers the directions ``first .. first + width`` [rad] counted from the
+                robot's beam 0; ``first`` is in ``[-3 pi / 2, pi]`` and ``width`` below ``pi``.
+            coeff (np.ndarray, shape (M,), complex):
+                ``coeff * beam_table[k]`` gives the hit formula's terms for beam ``k``.
+            n_faces (int):
+                The first ``n_faces`` obstacles are box faces, the rest robots.
         """
         range_max = self.config.range_max
         radius = self.robot_radius
@@ -340,20 +333,18 @@ class Lidar:
     def add_noise(self, ranges: np.ndarray, rng) -> np.ndarray:
         """Range noise as :meth:`scan` applies it, for callers that draw it per world.
 
-        Parameters
-        ----------
-        ranges : np.ndarray, shape (..., beams)
-            Exact ranges [m].
-        rng : np.random.Generator or a sequence of them
-            Source of the noise; draws one float32 normal per beam. With one generator per
-            entry of the leading axis (one per world), entry m's noise comes from ``rng[m]``
-            exactly as if that world were scanned alone.
+        Args:
+            ranges (np.ndarray, shape (..., beams)):
+                Exact ranges [m].
+            rng (np.random.Generator or a sequence of them):
+                Source of the noise; draws one float32 normal per beam. With one generator per
+                entry of the leading axis (one per world), entry m's noise comes from ``rng[m]``
+                exactly as if that world were scanned alone.
 
-        Returns
-        -------
-        np.ndarray, shape like ``ranges``, float32
-            Returns plus Gaussian noise of ``noise_std`` [m], clipped to
-            ``[range_min, range_max]``; beams at ``range_max`` (no hit) are left as they are.
+        Returns:
+            np.ndarray, shape like ``ranges``, float32:
+                Returns plus Gaussian noise of ``noise_std`` [m], clipped to
+                ``[range_min, range_max]``; beams at ``range_max`` (no hit) are left as they are.
         """
         cfg = self.config
         range_max = np.float32(cfg.range_max)

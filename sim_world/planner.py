@@ -56,7 +56,7 @@ class NavigationGrid:
         cx, cy = np.meshgrid(np.arange(self.cols), np.arange(self.rows))
         self.cell_centres = (np.stack([cx.ravel(), cy.ravel()], axis=1) + 0.5) * self.resolution
 
-    def drop_target(self, drop_index):
+    def drop_target(self, drop_index) -> np.ndarray:
         return self.num_pickups + np.asarray(drop_index)
 
     def cell_index(self, points: np.ndarray) -> np.ndarray:

@@ -64,7 +64,7 @@ class SpaceStepper:
         )
 
     @staticmethod
-    def _batch(fields, buffer: pymunk_batch.Buffer):
+    def _batch(fields, buffer: pymunk_batch.Buffer):  # noqa: ANN205 (a cffi struct pointer)
         data = ffi.new("pmBatchedData *")
         data.fields = fields.value
         data.floatArray = buffer._float_arr

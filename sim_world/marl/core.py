@@ -197,7 +197,9 @@ class GridParallelEnv(ParallelEnv):
     def action_space(self, agent: str) -> spaces.Discrete:
         return self._act_space
 
-    def reset(self, seed: int | None = None, options: dict | None = None):
+    def reset(
+        self, seed: int | None = None, options: dict | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, dict[str, Any]]]:
         obs = self.core.reset(seed)[0]
         self.agents = list(self.possible_agents)
         return {a: obs[i] for i, a in enumerate(self.agents)}, self._infos()
@@ -209,7 +211,7 @@ class GridParallelEnv(ParallelEnv):
             for i, a in enumerate(self.possible_agents)
         }
 
-    def step(self, actions: dict):
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("episode is over; call reset()")
         joint = np.full((1, self.core.num_agents), self.core.noop_action, dtype=np.int64)

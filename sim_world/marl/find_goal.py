@@ -79,7 +79,7 @@ class BatchedFindGoal(BatchedGridEnv):
         self.arrived = np.zeros((E, c.num_agents), dtype=bool)
         super().__init__(num_envs, seed)
 
-    def state(self):
+    def state(self) -> dict[str, np.ndarray]:
         return {
             "walls": self.walls.copy(),
             "goal": self.goal.copy(),
@@ -89,7 +89,7 @@ class BatchedFindGoal(BatchedGridEnv):
         }
 
     # -- reset
-    def draw_reset(self, n):
+    def draw_reset(self, n: int) -> dict[str, np.ndarray]:
         cells = self.inner * self.inner
         return {
             "goal": self.np_random.random((n, cells)),
@@ -97,7 +97,7 @@ class BatchedFindGoal(BatchedGridEnv):
             "agents": self.np_random.random((n, cells)),
         }
 
-    def reset_envs(self, idx, draws):
+    def reset_envs(self, idx: np.ndarray, draws: dict[str, np.ndarray]) -> None:
         idx = np.asarray(idx)
         todo = np.arange(len(idx))
         while todo.size:
@@ -135,7 +135,9 @@ class BatchedFindGoal(BatchedGridEnv):
         return ok
 
     # -- rules
-    def advance(self, actions, draws):
+    def advance(
+        self, actions: np.ndarray, draws: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
         E = self.num_envs
         rows = np.arange(E)
@@ -157,7 +159,7 @@ class BatchedFindGoal(BatchedGridEnv):
         return rewards, self.arrived.all(axis=1), self.t >= self.max_steps
 
     # -- observation
-    def observe(self):
+    def observe(self) -> np.ndarray:
         c, E, N = self.config, self.num_envs, self.num_agents
         r = c.view // 2
         side = c.size + 2 * r
@@ -178,13 +180,13 @@ class BatchedFindGoal(BatchedGridEnv):
         obs[e, i, k + c.size + cols] = 1.0
         return obs
 
-    def acting(self):
+    def acting(self) -> np.ndarray:
         return ~self.arrived
 
-    def agent_terminated(self):
+    def agent_terminated(self) -> np.ndarray:
         return self.arrived.copy()
 
-    def episode_stats(self, idx):
+    def episode_stats(self, idx: np.ndarray) -> list[dict[str, float]]:
         return [{"success": float(self.arrived[e].all())} for e in idx]
 
 

@@ -80,7 +80,7 @@ class BatchedIC3NetPredatorPrey(BatchedGridEnv):
         self.reached = np.zeros((E, c.num_predators), dtype=bool)
         super().__init__(num_envs, seed)
 
-    def state(self):
+    def state(self) -> dict[str, np.ndarray]:
         return {
             "pred": self.pred.copy(),
             "prey": self.prey.copy(),
@@ -88,10 +88,10 @@ class BatchedIC3NetPredatorPrey(BatchedGridEnv):
             "t": self.t.copy(),
         }
 
-    def draw_reset(self, n):
+    def draw_reset(self, n: int) -> dict[str, np.ndarray]:
         return {"cells": self.np_random.random((n, self.config.dim**2))}
 
-    def reset_envs(self, idx, draws):
+    def reset_envs(self, idx: np.ndarray, draws: dict[str, np.ndarray]) -> None:
         c = self.config
         cells = np.argsort(draws["cells"], axis=1, kind="stable")[:, : c.num_predators + 1]
         yx = np.stack(np.divmod(cells, c.dim), axis=-1)  # distinct cells, as IC3Net's choice
@@ -99,7 +99,9 @@ class BatchedIC3NetPredatorPrey(BatchedGridEnv):
         self.prey[idx] = yx[:, c.num_predators]
         self.reached[idx] = False
 
-    def advance(self, actions, draws):
+    def advance(
+        self, actions: np.ndarray, draws: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
         target = self.pred + MOVES[actions]
         inside = ((target >= 0) & (target < c.dim)).all(-1) & ~self.reached
@@ -110,7 +112,7 @@ class BatchedIC3NetPredatorPrey(BatchedGridEnv):
         self.t += 1
         return rewards, self.reached.all(axis=1), self.t >= self.max_steps
 
-    def observe(self):
+    def observe(self) -> np.ndarray:
         c, E, N = self.config, self.num_envs, self.num_agents
         v = c.vision
         side = c.dim + 2 * v
@@ -130,10 +132,10 @@ class BatchedIC3NetPredatorPrey(BatchedGridEnv):
         obs[..., 2 + 2 * k :] = np.minimum(window(preds, rows, cols, v) - own, 1.0)
         return obs
 
-    def acting(self):
+    def acting(self) -> np.ndarray:
         return ~self.reached
 
-    def episode_stats(self, idx):
+    def episode_stats(self, idx: np.ndarray) -> list[dict[str, float]]:
         return [{"success": float(self.reached[e].all())} for e in idx]
 
 

@@ -86,7 +86,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
         self.lone_contacts = np.zeros(E, dtype=np.int64)
         super().__init__(num_envs, seed)
 
-    def state(self):
+    def state(self) -> dict[str, np.ndarray]:
         return {
             "pred": self.pred.copy(),
             "prey": self.prey.copy(),
@@ -95,7 +95,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
         }
 
     # -- reset
-    def draw_reset(self, n):
+    def draw_reset(self, n: int) -> dict[str, np.ndarray]:
         c = self.config
         cells = (c.size - 1) ** 2  # ma-gym's randint(0, size - 1) excludes the last row/column
         return {
@@ -103,7 +103,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
             "prey": self.np_random.random((n, c.num_prey, cells)),
         }
 
-    def reset_envs(self, idx, draws):
+    def reset_envs(self, idx: np.ndarray, draws: dict[str, np.ndarray]) -> None:
         c = self.config
         side = c.size - 1
         order = np.argsort(draws["pred"], axis=1, kind="stable")[:, : c.num_predators]
@@ -125,7 +125,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
         self.lone_contacts[idx] = 0
 
     # -- rules
-    def draw_step(self):
+    def draw_step(self) -> dict[str, np.ndarray]:
         c = self.config
         return {
             "prey_moves": self.np_random.choice(
@@ -133,7 +133,9 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
             )
         }
 
-    def advance(self, actions, draws):
+    def advance(
+        self, actions: np.ndarray, draws: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         c = self.config
         for i in range(c.num_predators):
             target = self.pred[:, i] + MOVES[actions[:, i]]
@@ -177,7 +179,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
         return reward
 
     # -- observation
-    def observe(self):
+    def observe(self) -> np.ndarray:
         c = self.config
         r = c.view // 2
         grid = np.zeros((self.num_envs, c.size + 2 * r, c.size + 2 * r), dtype=np.float32)
@@ -189,7 +191,7 @@ class BatchedMaGymPredatorPrey(BatchedGridEnv):
         obs[..., -1] = (self.t / c.max_steps)[:, None]
         return obs
 
-    def episode_stats(self, idx):
+    def episode_stats(self, idx: np.ndarray) -> list[dict[str, float]]:
         return [
             {"captures": float(self.captures[e]), "lone_contacts": float(self.lone_contacts[e])}
             for e in idx

@@ -205,7 +205,7 @@ class BatchedTrafficJunction(BatchedGridEnv):
         super().__init__(num_envs, seed)
 
     # -- state
-    def reset_envs(self, idx, draws):
+    def reset_envs(self, idx: np.ndarray, draws: dict[str, np.ndarray]) -> None:
         for a in (self.alive, self.route, self.progress, self.wait, self.last_act):
             a[idx] = 0
         self.failed[idx] = False
@@ -217,7 +217,7 @@ class BatchedTrafficJunction(BatchedGridEnv):
         prog = np.where(self.alive, self.progress, 0)
         return self.route_cells[route, prog]
 
-    def state(self):
+    def state(self) -> dict[str, np.ndarray]:
         return {
             "alive": self.alive.copy(),
             "route": np.where(self.alive, self.route, -1),
@@ -228,7 +228,7 @@ class BatchedTrafficJunction(BatchedGridEnv):
         }
 
     # -- rules
-    def draw_step(self):
+    def draw_step(self) -> dict[str, np.ndarray]:
         shape = (self.num_envs, len(self.group_routes))
         return {
             "arrive": self.np_random.random(shape),
@@ -236,7 +236,9 @@ class BatchedTrafficJunction(BatchedGridEnv):
             "path": self.np_random.random(shape),
         }
 
-    def advance(self, actions, draws):
+    def advance(
+        self, actions: np.ndarray, draws: dict[str, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         alive = self.alive
         self.wait += alive
         self.last_act = np.where(alive, actions, self.last_act)
@@ -281,7 +283,7 @@ class BatchedTrafficJunction(BatchedGridEnv):
             self.last_act[e, i] = GAS
 
     # -- observation
-    def observe(self):
+    def observe(self) -> np.ndarray:
         c, E, N = self.config, self.num_envs, self.num_agents
         obs = np.zeros((E, N, self.obs_dim), dtype=np.float32)
         alive = self.alive
@@ -306,16 +308,16 @@ class BatchedTrafficJunction(BatchedGridEnv):
         obs *= alive[..., None]
         return obs
 
-    def acting(self):
+    def acting(self) -> np.ndarray:
         return self.alive.copy()
 
-    def left(self):
+    def left(self) -> np.ndarray:
         return self.left_road.copy()
 
-    def present(self):
+    def present(self) -> np.ndarray:
         return self.alive.copy()
 
-    def episode_stats(self, idx):
+    def episode_stats(self, idx: np.ndarray) -> list[dict[str, float]]:
         return [
             {"success": float(not self.failed[e]), "crash_steps": float(self.crash_steps[e])}
             for e in idx

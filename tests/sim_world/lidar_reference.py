@@ -24,23 +24,21 @@ def reference_scan(
 ) -> np.ndarray:
     """Plain per-ray scan with pymunk segment queries, to check :meth:`Lidar.scan` against.
 
-    Parameters
-    ----------
-    boxes : np.ndarray, shape (S, 4)
-        Static boxes ``[xmin, ymin, xmax, ymax]`` [m].
-    robot_radius : float
-        Radius of every robot's circle [m].
-    positions : np.ndarray, shape (R, 2)
-        Robot centres [m].
-    headings : np.ndarray, shape (R,)
-        Robot headings [rad].
-    config : LidarConfig
-        Beam geometry; noise is not applied.
+    Args:
+        boxes (np.ndarray, shape (S, 4)):
+            Static boxes ``[xmin, ymin, xmax, ymax]`` [m].
+        robot_radius (float):
+            Radius of every robot's circle [m].
+        positions (np.ndarray, shape (R, 2)):
+            Robot centres [m].
+        headings (np.ndarray, shape (R,)):
+            Robot headings [rad].
+        config (LidarConfig):
+            Beam geometry; noise is not applied.
 
-    Returns
-    -------
-    np.ndarray, shape (R, beams), float64
-        Ranges [m], ``range_max`` where the segment query finds nothing.
+    Returns:
+        np.ndarray, shape (R, beams), float64:
+            Ranges [m], ``range_max`` where the segment query finds nothing.
     """
     space = pymunk.Space()
     for xmin, ymin, xmax, ymax in np.asarray(boxes, dtype=float).reshape(-1, 4):
@@ -78,27 +76,29 @@ def random_scene(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A random floor of non-overlapping boxes inside four walls, with robots in free space.
 
-    Parameters
-    ----------
-    rng : np.random.Generator
-        Source of randomness.
-    num_robots, num_boxes : int
-        Robots and shelf boxes to place (walls come on top).
-    width, height : float, optional
-        Floor size [m]; by default 16 m^2 of floor per box at an aspect ratio of 4:3.
-    robot_radius : float
-        Robot radius [m].
-    clearance : float
-        Least gap between a robot and a box or another robot [m].
+    Args:
+        rng (np.random.Generator):
+            Source of randomness.
+        num_robots (int):
+            Robots to place.
+        num_boxes (int):
+            Shelf boxes to place (walls come on top).
+        width (float, optional):
+            Floor width [m]; by default 16 m^2 of floor per box at an aspect ratio of 4:3.
+        height (float, optional):
+            Floor height [m], the same default.
+        robot_radius (float):
+            Robot radius [m].
+        clearance (float):
+            Least gap between a robot and a box or another robot [m].
 
-    Returns
-    -------
-    boxes : np.ndarray, shape (num_boxes + 4, 4)
-        Shelf boxes, then the walls (boxes just outside ``[0, width] x [0, height]``) [m].
-    positions : np.ndarray, shape (num_robots, 2)
-        Robot centres [m].
-    headings : np.ndarray, shape (num_robots,)
-        Headings [rad], uniform over the circle.
+    Returns:
+        boxes (np.ndarray, shape (num_boxes + 4, 4)):
+            Shelf boxes, then the walls (boxes just outside ``[0, width] x [0, height]``) [m].
+        positions (np.ndarray, shape (num_robots, 2)):
+            Robot centres [m].
+        headings (np.ndarray, shape (num_robots,)):
+            Headings [rad], uniform over the circle.
     """
     if width is None or height is None:
         area = 16.0 * max(num_boxes, 1)
@@ -148,27 +148,27 @@ def random_free_positions(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Robots placed uniformly at random on the free floor, with random headings.
 
-    Parameters
-    ----------
-    rng : np.random.Generator
-        Source of randomness.
-    boxes : np.ndarray, shape (S, 4)
-        Obstacles ``[xmin, ymin, xmax, ymax]`` [m].
-    num_robots : int
-        Robots to place.
-    width, height : float
-        The floor ``[0, width] x [0, height]`` [m].
-    robot_radius : float
-        Robot radius [m].
-    clearance : float
-        Least gap between a robot and a box or another robot [m].
+    Args:
+        rng (np.random.Generator):
+            Source of randomness.
+        boxes (np.ndarray, shape (S, 4)):
+            Obstacles ``[xmin, ymin, xmax, ymax]`` [m].
+        num_robots (int):
+            Robots to place.
+        width (float):
+            The floor is ``[0, width] x [0, height]`` [m].
+        height (float):
+            See ``width``.
+        robot_radius (float):
+            Robot radius [m].
+        clearance (float):
+            Least gap between a robot and a box or another robot [m].
 
-    Returns
-    -------
-    positions : np.ndarray, shape (num_robots, 2)
-        Robot centres [m].
-    headings : np.ndarray, shape (num_robots,)
-        Headings [rad], uniform over the circle.
+    Returns:
+        positions (np.ndarray, shape (num_robots, 2)):
+            Robot centres [m].
+        headings (np.ndarray, shape (num_robots,)):
+            Headings [rad], uniform over the circle.
     """
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
     positions = np.empty((0, 2))
