@@ -120,9 +120,10 @@ def main() -> int:
         pubs["obs"].publish(m)
     for _, m in actions(step):
         pubs["action"].publish(m)
-    for p in pubs.values():
-        p.wait_for_all_acked(rclpy.duration.Duration(seconds=5))
-    print(f"done {step}", flush=True)
+    # Until the readers have them: a message not acknowledged when this process exits is lost,
+    # and how long the acknowledgements take is the free CPU's (5 s was not always enough).
+    acked = all(p.wait_for_all_acked(rclpy.duration.Duration(seconds=60)) for p in pubs.values())
+    print(f"done {step}" if acked else "not acknowledged within 60 s", flush=True)
     node.destroy_node()
     rclpy.try_shutdown()
     return 0
