@@ -14,9 +14,14 @@ from __future__ import annotations
 import shutil
 import tempfile
 import time
-from pathlib import Path
+from typing import TYPE_CHECKING
+
+import psutil
 
 from bench.ros_loop import _rss_mb
+
+if TYPE_CHECKING:
+    from playwright.sync_api import BrowserContext
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMIUM_FLAGS = [
@@ -31,7 +36,9 @@ CHROMIUM_FLAGS = [
 ]
 
 
-def open_browser(playwright, profile: str | None = None, viewport=(1400, 800)):
+def open_browser(
+    playwright, profile: str | None = None, viewport: tuple[int, int] = (1400, 800)
+) -> BrowserContext:
     """A persistent Chromium context on a fresh profile folder (``profile``: that folder)."""
     if CHROMIUM is None:
         raise RuntimeError("no chromium on PATH: `make setup` installs Debian's chromium as root")
@@ -47,14 +54,9 @@ def open_browser(playwright, profile: str | None = None, viewport=(1400, 800)):
 def processes_with(marker: str) -> list[int]:
     """PIDs whose command line contains ``marker`` (a profile folder: that browser's processes)."""
     out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                cmd = (entry / "cmdline").read_bytes()
-            except OSError:
-                continue
-            if marker.encode() in cmd:
-                out.append(int(entry.name))
+    for process in psutil.process_iter(["cmdline"]):
+        if any(marker in arg for arg in process.info["cmdline"] or ()):
+            out.append(process.pid)
     return out
 
 

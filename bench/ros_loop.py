@@ -42,11 +42,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from scalecomm_ros.launcher import child_pids  # noqa: E402
 
 PRESET_FOR = {3: "small", 8: "medium", 32: "large"}
 UNSIGNED = False  # --unsigned: the runs without a fleet key (what signing costs)
@@ -66,31 +66,42 @@ def layout_for(robots: int, folder: Path) -> str:
     return str(path)
 
 
-def _rss_mb(pid: int) -> float:
+def child_pids(pid: int) -> list[int]:
+    """The processes ``pid`` started (none once it is gone)."""
     try:
-        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return 0.0
+        return [child.pid for child in psutil.Process(pid).children()]
+    except psutil.NoSuchProcess:
+        return []
+
+
+def _rss_mb(pid: int) -> float:
+    """Resident memory of a process [MB] (0 once it is gone)."""
+    try:
+        return psutil.Process(pid).memory_info().rss / 2**20
+    except psutil.NoSuchProcess:
+        return 0.0
 
 
 def cpu_s(pid: int) -> float:
     """User + system CPU of a process so far [s] (0 once it is gone)."""
     try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
+        times = psutil.Process(pid).cpu_times()
+    except psutil.NoSuchProcess:
         return 0.0
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return times.user + times.system
+
+
+def _command_has(pid: int, *words: str) -> bool:
+    """Whether the process's command line has one of ``words`` as an argument (False once it
+    is gone)."""
+    try:
+        return any(word in psutil.Process(pid).cmdline() for word in words)
+    except psutil.NoSuchProcess:
+        return False
 
 
 def _is_agent(pid: int) -> bool:
-    try:
-        cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
-    except OSError:  # it just exited
-        return False
-    return b" agent " in cmd or b" agents " in cmd
+    return _command_has(pid, "agent", "agents")
 
 
 def whole_fleet(agent_rss: list[float], processes: int) -> list[float] | None:
@@ -137,10 +148,7 @@ def free_port() -> int:
 
 
 def _is_dashboard(pid: int) -> bool:
-    try:
-        return b" dashboard " in Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ")
-    except OSError:
-        return False
+    return _command_has(pid, "dashboard")
 
 
 def run_once(

@@ -39,6 +39,7 @@ from collections import deque
 from collections.abc import Sequence
 
 import numpy as np
+import rclpy
 from rclpy.node import Node
 from scalecomm_msgs.msg import Action, LatentMessage, Observation
 from std_msgs.msg import String
@@ -60,8 +61,12 @@ from scalecomm_ros.common import (
     as_numpy,
     float_array,
     latent_qos,
+    make_executor,
     parse_layout_message,
+    parse_own_args,
     robot_topics,
+    run_node,
+    spin_until_shutdown,
 )
 from scalecomm_ros.diagnostics import ERROR, RECENT_S, WARN, Diagnostics, Recent, counter_problems
 from scalecomm_ros.fleet import own_identity
@@ -291,7 +296,7 @@ class AgentHost(Node):
         bad = self.signer.check(auth, content)
         return (bad, f"an observation for amr_{robot.id}") if bad else None
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         if getattr(self, "gate", None) is not None:
             self.gate.destroy()
         return super().destroy_node()
@@ -652,7 +657,7 @@ class AgentHost(Node):
             self._accept_latent(heapq.heappop(self.delayed)[2])
         self.try_act()
 
-    def peers_ready(self, robot: Robot, msg: Observation):
+    def peers_ready(self, robot: Robot, msg: Observation) -> tuple[np.ndarray, np.ndarray] | None:
         """(mask, vectors) of the peers' messages ``robot`` uses for ``msg``; None to wait."""
         now = time.monotonic()
         if not self.policy.sends:  # a policy that sends nothing reads nothing: no peer to wait for
@@ -851,7 +856,9 @@ def _vector_problem(msg: LatentMessage, policy, sender: int):
     return None
 
 
-def observation_problem(msg: Observation, agent_id: int, lay, num_robots: int):
+def observation_problem(
+    msg: Observation, agent_id: int, lay, num_robots: int
+) -> tuple[str, str] | None:
     """Why an observation is unusable for robot ``agent_id`` of a world with layout ``lay``."""
     if msg.agent_id != agent_id:
         return ("wrong_agent_id", f"observation for {msg.agent_id}")
@@ -945,71 +952,46 @@ def _overrides(args) -> dict:
 
 def run_agents(ids: list[int], args, ros_args: list[str]) -> int:
     """Build the host of ``ids`` and spin it; exit code 2 with one line on a start-up error."""
-    import rclpy
-
-    from scalecomm_ros.common import (
-        ends_on_shutdown,
-        init_ros,
-        make_executor,
-        spin_until_shutdown,
-    )
-
     try:
         signer = fleet_key.signer_from_args(args, "this agent")
     except fleet_key.FleetKeyError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    try:
-        init_ros(ros_args)
-    except ValueError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    host = None
-    code = 0
-    try:
-        with ends_on_shutdown():
-            host = AgentHost(ids, _overrides(args), signer)
-            executor = make_executor(args.executor)
-            executor.add_node(host)
-            spin_until_shutdown(
-                executor,
-                done=lambda: host.exit_error is not None,
-                on_error=lambda text: host.drop(None, "executor_error", text),
-            )
-        if host.exit_error is not None:
-            raise AgentExit(*host.exit_error)
-    except (PolicyError, AgentExit) as err:
-        print(f"error: {err}", file=sys.stderr)
-        code = getattr(err, "code", 2)
-        if host is not None and rclpy.ok():
+
+    def serve(host: AgentHost) -> int:
+        executor = make_executor(args.executor)
+        executor.add_node(host)
+        spin_until_shutdown(
+            executor,
+            done=lambda: host.exit_error is not None,
+            on_error=lambda text: host.drop(None, "executor_error", text),
+        )
+        if host.exit_error is None:
+            return 0
+        # Said here, not raised: an exception raised after the context's shutdown would count
+        # as the normal end of the node (scalecomm_ros.common.ends_on_shutdown).
+        if rclpy.ok():
             host.release()
-    finally:
-        if host is not None:
-            host.destroy_node()
-        rclpy.try_shutdown()
-    return code
-
-
-def _own_args(argv: list[str]) -> list[str]:
-    """The command line without its ROS part; exit 2 with one line when that part is bad."""
-    from scalecomm_ros.common import without_ros_args
+        code, message = host.exit_error
+        print(f"error: {message}", file=sys.stderr)
+        return code
 
     try:
-        return without_ros_args(argv)
-    except ValueError as err:
+        return run_node(lambda: AgentHost(ids, _overrides(args), signer), serve, ros_args)
+    except (ValueError, PolicyError, AgentExit) as err:  # ValueError: a bad --ros-args part
         print(f"error: {err}", file=sys.stderr)
-        sys.exit(2)
+        return getattr(err, "code", 2)
 
 
 def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_arg_parser(prog).parse_args(_own_args(argv))
+    args = parse_own_args(build_arg_parser(prog), argv)
     return run_agents([args.agent_id], args, ["agent", *argv])
 
 
 def main_many(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_arg_parser(prog, many=True).parse_args(_own_args(argv))
+    args = parse_own_args(build_arg_parser(prog, many=True), argv)
     try:
         ids = parse_ids(args.ids)
     except ValueError:

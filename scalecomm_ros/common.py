@@ -12,12 +12,16 @@ robot namespaces cannot hold the nodes).
 
 from __future__ import annotations
 
+import argparse
 import array
 import json
 import re
+import sys
 import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rclpy.qos import (
@@ -28,6 +32,11 @@ from rclpy.qos import (
     qos_profile_sensor_data,
 )
 from std_msgs.msg import String
+
+if TYPE_CHECKING:
+    from rclpy.executors import Executor
+
+    from sim_world.obs_layout import ObservationLayout
 
 # Fleet topics, relative to the fleet's namespace (see the module docstring).
 LATENT_TOPIC = "scalecomm/latent"
@@ -125,7 +134,7 @@ def layout_message(world, session: int = 0, signer=None) -> String:
     return String(data=signer.sign_json(payload))
 
 
-def parse_layout_message(text: str):
+def parse_layout_message(text: str) -> tuple[ObservationLayout, dict]:
     """(ObservationLayout, the message as a dict) of a ``/sim/layout`` message; ValueError."""
     from sim_world.obs_layout import ObservationLayout
 
@@ -255,7 +264,7 @@ class DropCounter:
 
 
 @contextmanager
-def ends_on_shutdown(context=None):
+def ends_on_shutdown(context=None) -> Iterator[None]:
     """Treat Ctrl-C and a shutdown of the ROS context as the normal end of a node's life.
 
     rclpy's SIGINT handler shuts the context down from under a spinning executor; depending on
@@ -278,7 +287,7 @@ def ends_on_shutdown(context=None):
 EXECUTORS = ("events", "single")
 
 
-def make_executor(kind: str = "events", context=None):
+def make_executor(kind: str = "events", context=None) -> Executor:
     """The executor a node of ours spins in: ``events`` (rclpy's EventsExecutor, the cheapest
     dispatch measured here: BENCHMARKS.md "Executors") or ``single`` (SingleThreadedExecutor)."""
     if kind == "events":
@@ -340,6 +349,18 @@ def without_ros_args(argv: list[str]) -> list[str]:
         raise ValueError(_rcl_error_line(err)) from None
 
 
+def parse_own_args(parser: argparse.ArgumentParser, argv: list[str]) -> argparse.Namespace:
+    """``parser.parse_args`` on the command line without its ``--ros-args`` part (which
+    ``rclpy.init`` reads); a bad ``--ros-args`` part is one ``error:`` line and exit 2, as a
+    bad argument of ours is."""
+    try:
+        own = without_ros_args(["prog", *argv])[1:]
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        sys.exit(2)
+    return parser.parse_args(own)
+
+
 def init_ros(args=None, context=None) -> None:
     """``rclpy.init`` whose failure on our command line (a ``--params-file`` that is missing or
     does not parse, a malformed ``--ros-args``) is a one-line ValueError, not rcl's traceback:
@@ -352,26 +373,44 @@ def init_ros(args=None, context=None) -> None:
         raise ValueError(_rcl_error_line(err)) from None
 
 
-def spin_node(node_factory, args=None, executor: str = "events") -> int:
-    """The ros2/demos main(): init, build, spin, shut down cleanly on Ctrl-C or shutdown."""
+def run_node(make_node: Callable, run: Callable, args: list[str] | None = None) -> int:
+    """The ros2/demos main() around one node: ``rclpy.init`` on our command line (a bad
+    ``--ros-args`` is a one-line ValueError, before anything starts), the node ``make_node()``
+    builds, ``run(node)``, Ctrl-C or a shutdown of the context as the normal end, and the node
+    destroyed and rclpy shut down however the block ends.
+
+    Returns what ``run`` returns (``None``: the node's ``exit_code``, 0 without one); 2 when the
+    node was never built (interrupted while starting)."""
     import rclpy
 
     init_ros(args)
     node = None
+    code = None
     try:
         with ends_on_shutdown():
-            node = node_factory()
-            spinner = make_executor(executor)
-            spinner.add_node(node)
-            spin_until_shutdown(spinner, on_error=_executor_error_sink(node))
+            node = make_node()
+            code = run(node)
     finally:
         if node is not None:
-            code = getattr(node, "exit_code", 0)
             node.destroy_node()
-        else:
-            code = 2
         rclpy.try_shutdown()
-    return code
+    if node is None:
+        return 2
+    return getattr(node, "exit_code", 0) if code is None else code
+
+
+def spin_node(
+    node_factory: Callable, args: list[str] | None = None, executor: str = "events"
+) -> int:
+    """A node that lives until Ctrl-C or a shutdown: :func:`run_node` with a spin of
+    ``executor``, whose callback errors go to the node's drop counter."""
+
+    def spin(node) -> None:
+        spinner = make_executor(executor)
+        spinner.add_node(node)
+        spin_until_shutdown(spinner, on_error=_executor_error_sink(node))
+
+    return run_node(node_factory, spin, args)
 
 
 def _executor_error_sink(node):

@@ -393,43 +393,40 @@ def _serve_replay(args) -> int:
 
 
 def _serve_live(args, argv: list[str]) -> int:
-    import rclpy
-
-    from scalecomm_ros.common import ends_on_shutdown, make_executor, spin_until_shutdown
+    from scalecomm_ros.common import make_executor, run_node, spin_until_shutdown
     from scalecomm_ros.dashboard_node import DashboardNode
 
     source = LiveSource()
     server = open_server(args.host, args.port, source)
     thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2})
-    rclpy.init(args=["dashboard", *argv])
-    node = None
+
+    def serve(node: DashboardNode) -> int:
+        thread.start()
+        print(f"dashboard: {server.url()} (live; Ctrl-C to stop)", flush=True)
+        executor = make_executor("events")
+        executor.add_node(node)
+        spin_until_shutdown(executor, on_error=lambda text: node.drops.drop("executor", text))
+        return 0
+
     try:
-        with ends_on_shutdown():
-            node = DashboardNode(source, server, args.rate, args.sample_robot)
-            thread.start()
-            print(f"dashboard: {server.url()} (live; Ctrl-C to stop)", flush=True)
-            executor = make_executor("events")
-            executor.add_node(node)
-            spin_until_shutdown(executor, on_error=lambda text: node.drops.drop("executor", text))
+        return run_node(
+            lambda: DashboardNode(source, server, args.rate, args.sample_robot),
+            serve,
+            ["dashboard", *argv],
+        )
     finally:
         source.stop()
         if thread.is_alive():
             server.shutdown()
         server.server_close()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
 
 
 def main(argv=None, prog=None) -> int:
-    from rclpy.utilities import remove_ros_args
-
-    from scalecomm_ros.common import watch_parent
+    from scalecomm_ros.common import parse_own_args, watch_parent
 
     watch_parent()
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_arg_parser(prog).parse_args(remove_ros_args(args=["dashboard", *argv])[1:])
+    args = parse_own_args(build_arg_parser(prog), argv)
     try:
         _check(args)
         return _serve_replay(args) if args.replay else _serve_live(args, argv)

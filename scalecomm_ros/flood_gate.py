@@ -19,10 +19,14 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 from rclpy.serialization import deserialize_message
 
 from scalecomm_ros.wire import WireError
+
+if TYPE_CHECKING:
+    from rclpy.node import Node
 
 Prefilter = Callable[[bytes], "tuple[str, str] | None"]
 """Raw bytes -> None to accept, or (reason, detail) to drop."""
@@ -77,9 +81,10 @@ class FleetInput:
             self.gate.side_node().destroy_subscription(raw)
 
     def drain(self, most: int) -> int:
-        """Take up to ``most`` waiting messages and handle each; how many there were. (Bounded:
-        a flood faster than the node can reject must not keep it in one input forever; what
-        does not fit overflows the reader's history instead.)"""
+        """Take up to ``most`` waiting messages and handle each; how many there were.
+
+        Bounded: a flood faster than the node can reject must not keep it in one input forever;
+        what does not fit overflows the reader's history instead."""
         if self.raw is None:
             return 0
         handle, taken = self.raw.handle, 0
@@ -135,7 +140,7 @@ class FloodGate:
     def mode(self) -> str:
         return "polled" if self.polled else "events"
 
-    def side_node(self):
+    def side_node(self) -> Node:
         """A node in the same context (one DDS participant) that no executor spins."""
         if self._side is None:
             import rclpy

@@ -42,20 +42,6 @@ from sim_world.obs_layout import observation_layout_of
 CLI = [sys.executable, "-m", "scalecomm_ros.cli"]
 
 
-def child_pids(pid: int) -> list[int]:
-    """PIDs whose parent is ``pid`` (from /proc), e.g. the processes a launcher started."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                out.append(int(entry.name))
-    return out
-
-
 @dataclass
 class Child:
     name: str

@@ -16,14 +16,14 @@ import argparse
 import re
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.utilities import remove_ros_args
 
 from scalecomm_ros import diagnostics, mcap_io
-from scalecomm_ros.common import ends_on_shutdown
+from scalecomm_ros.common import parse_own_args, run_node
 from scalecomm_ros.diagnostics import WARN, Diagnostics
 from scalecomm_ros.mcap_writer import DEFAULT_CHUNK_SIZE, Recorder, qos_profiles_yaml
 from sim_world.arguments import number
@@ -191,62 +191,69 @@ def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
-    from pathlib import Path
-
-    argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_arg_parser(prog).parse_args(remove_ros_args(args=argv))
-    output = Path(args.output)
-    if output.exists() and not args.overwrite:
-        print(f"error: {args.output} exists; pass --overwrite to replace it", file=sys.stderr)
-        return 2
+def _clear_output(output: Path, overwrite: bool) -> str | None:
+    """Make room for the recording at ``output``; the error line when there is none to make."""
+    if output.exists() and not overwrite:
+        return f"{output} exists; pass --overwrite to replace it"
     if output.is_dir():  # --overwrite of a bag: its own files go, nothing else in the folder
         for old in [output / mcap_io.BAG_METADATA, *output.glob("*.mcap")]:
             old.unlink(missing_ok=True)
     elif output.suffix != ".mcap" and output.exists():
-        print(
-            f"error: {args.output} is a file; a bag is a folder (or name a .mcap)", file=sys.stderr
-        )
+        return f"{output} is a file; a bag is a folder (or name a .mcap)"
+    return None
+
+
+def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_own_args(build_arg_parser(prog), argv)
+    problem = _clear_output(Path(args.output), args.overwrite)
+    if problem:
+        print(f"error: {problem}", file=sys.stderr)
         return 2
 
     def report(rec: Recorder) -> None:
         print(f"chunk written: {rec.messages_flushed} messages on disk", flush=True)
 
-    recorder = Recorder(
-        args.output,
-        chunk_size=args.chunk_size,
-        flush_interval_s=args.flush_interval,
-        compression=args.compression,
-        max_bytes=args.max_bytes,
-        max_duration_s=args.max_duration,
-        split=args.split,
-        on_chunk=report if args.progress else None,
-    )
-    rclpy.init(args=argv)
-    node = None
-    try:
+    recorder = None
+
+    def make_node() -> RecorderNode:
+        nonlocal recorder
+        # Opened only once rclpy has accepted the command line: bad --ros-args leave no file.
+        recorder = Recorder(
+            args.output,
+            chunk_size=args.chunk_size,
+            flush_interval_s=args.flush_interval,
+            compression=args.compression,
+            max_bytes=args.max_bytes,
+            max_duration_s=args.max_duration,
+            split=args.split,
+            on_chunk=report if args.progress else None,
+        )
+        return RecorderNode(
+            recorder, args.topics, exclude=args.exclude, discovery_period_s=args.discovery_period
+        )
+
+    def record(node: RecorderNode) -> int:
         # A signal ends the recording between two chunks' worth of callbacks: the recorder
         # itself is consistent and gets closed below.
-        with ends_on_shutdown():
-            node = RecorderNode(
-                recorder,
-                args.topics,
-                exclude=args.exclude,
-                discovery_period_s=args.discovery_period,
-            )
-            while rclpy.ok() and not recorder.stopped:
-                rclpy.spin_once(node, timeout_sec=0.2)
-            if recorder.stopped:
-                node.get_logger().info("limit reached, recording stopped")
+        while rclpy.ok() and not recorder.stopped:
+            rclpy.spin_once(node, timeout_sec=0.2)
+        if recorder.stopped:
+            node.get_logger().info("limit reached, recording stopped")
+        return 0
+
+    try:
+        run_node(make_node, record, ["recorder", *argv])
+    except ValueError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     finally:
-        recorder.close()
-        where = ", ".join(str(p) for p in recorder.paths)
-        if recorder.bag:
-            where = f"{args.output} ({where}, {mcap_io.BAG_METADATA})"
-        print(f"recorded {recorder.messages_written} messages to {where}", flush=True)
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        if recorder is not None:
+            recorder.close()
+            where = ", ".join(str(p) for p in recorder.paths)
+            if recorder.bag:
+                where = f"{args.output} ({where}, {mcap_io.BAG_METADATA})"
+            print(f"recorded {recorder.messages_written} messages to {where}", flush=True)
     return 0
 
 

@@ -308,7 +308,7 @@ class SimNode(Node):
         bad = self.signer.check(auth, content)
         return (bad, f"an action on amr_{topic_id}/action") if bad else None
 
-    def destroy_node(self):
+    def destroy_node(self) -> None:
         self.gate.destroy()
         return super().destroy_node()
 
@@ -640,13 +640,13 @@ def build_arg_parser(prog=None) -> argparse.ArgumentParser:
 def main(argv=None, prog=None) -> int:
     from rclpy.exceptions import ParameterException
 
-    from scalecomm_ros.common import watch_parent, without_ros_args
+    from scalecomm_ros.common import parse_own_args, watch_parent
     from sim_world.layout import LayoutError
 
     watch_parent()
     argv = list(sys.argv[1:] if argv is None else argv)
+    args = parse_own_args(build_arg_parser(prog), argv)
     try:
-        args = build_arg_parser(prog).parse_args(without_ros_args(["sim", *argv])[1:])
         signer = fleet_key.signer_from_args(args, "the sim")
         return spin_node(lambda: SimNode(signer), args=["sim", *argv], executor=args.executor)
     except (ValueError, OSError, LayoutError, ParameterException) as err:

@@ -43,9 +43,8 @@ from rclpy.clock import Clock, ClockType
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import qos_profile_sensor_data
-from rclpy.utilities import remove_ros_args
 
-from scalecomm_ros.common import ends_on_shutdown
+from scalecomm_ros.common import parse_own_args, run_node
 from scalecomm_ros.mcap_io import message_class
 from sim_world.arguments import count
 
@@ -443,18 +442,12 @@ def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_arg_parser(prog).parse_args(remove_ros_args(args=argv))
-    rclpy.init(args=argv)
-    node = None
+    args = parse_own_args(build_arg_parser(prog), argv)
     try:
-        with ends_on_shutdown():
-            node = _make_node()
-            args.run(node, args)
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return 0
+        return run_node(_make_node, lambda node: args.run(node, args), ["topic", *argv])
+    except ValueError as err:  # a bad --ros-args part
+        print(f"error: {err}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import os
 import shlex
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 from scalecomm_ros.help_format import DefaultsHelpFormatter
@@ -106,7 +107,11 @@ def _agent_statuses(node, statuses: dict, followed: set) -> None:
 
 
 def request_reload(
-    policy: Path, timeout_s: float, signer=None, namespace: str = "/"
+    policy: Path,
+    timeout_s: float,
+    signer=None,
+    namespace: str = "/",
+    ros_args: Sequence[str] = (),
 ) -> tuple[list[int], list[int]]:
     """Ask every running agent to load ``policy``; (ids now on it, ids that are not).
 
@@ -114,20 +119,20 @@ def request_reload(
     their set has been stable for a second (at least 2 s, at most ``timeout_s``), saying what it
     waits for; it then publishes the request (signed with the fleet key when there is one) once
     every agent process's reload subscription is matched, and waits for their statuses to name
-    the new file."""
+    the new file. ``ros_args`` is the command line whose ``--ros-args`` part rclpy reads
+    (remappings, ``use_sim_time``, a params file)."""
     import rclpy
     from std_msgs.msg import String
 
-    from scalecomm_ros.common import RELIABLE, RELOAD_TOPIC
+    from scalecomm_ros.common import RELIABLE, RELOAD_TOPIC, run_node
     from scalecomm_ros.fleet_key import Signer
 
     signer = signer or Signer(None)
     target = str(policy.resolve())
-    rclpy.init()
-    node = rclpy.create_node("trainer", namespace=namespace)
     statuses: dict[str, dict] = {}
     followed: set[str] = set()
-    try:
+
+    def ask(node) -> tuple[list[int], list[int]]:
         pub = node.create_publisher(String, RELOAD_TOPIC, RELIABLE)
         start = time.monotonic()
         deadline = start + timeout_s
@@ -154,9 +159,12 @@ def request_reload(
         done = sorted(s["agent_id"] for s in statuses.values() if s.get("policy") == target)
         rest = sorted(s["agent_id"] for s in statuses.values() if s.get("policy") != target)
         return done, rest
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+
+    # Interrupted (Ctrl-C): nobody was asked, or the answers are incomplete; report none.
+    answer = run_node(
+        lambda: rclpy.create_node("trainer", namespace=namespace), ask, ["trainer", *ros_args]
+    )
+    return answer if isinstance(answer, tuple) else ([], [])
 
 
 def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -215,10 +223,11 @@ def main(argv=None, prog=None) -> int:
         from scalecomm_ros import recorder
 
         return recorder.main(argv[1:], prog=f"{prog or 'trainer'} record")
-    from scalecomm_ros.common import fleet_namespace
+    from scalecomm_ros.common import fleet_namespace, parse_own_args
 
-    args = build_arg_parser(prog).parse_args(argv)
+    args = parse_own_args(build_arg_parser(prog), argv)
     args.command = "scalecomm trainer " + shlex.join(argv)
+    args.ros_args = argv
     try:
         args.namespace = fleet_namespace(args.namespace)
     except ValueError as err:
@@ -238,7 +247,7 @@ def main(argv=None, prog=None) -> int:
     print(f"trainer: new policy {policy}")
     if not args.reload:
         return 0
-    return _reload_and_report(policy, args.reload_timeout, signer, args.namespace)
+    return _reload_and_report(policy, args.reload_timeout, signer, args)
 
 
 def _reload_main(args) -> int:
@@ -253,11 +262,15 @@ def _reload_main(args) -> int:
     except FleetKeyError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    return _reload_and_report(policy, args.timeout, signer, args.namespace)
+    return _reload_and_report(policy, args.timeout, signer, args)
 
 
-def _reload_and_report(policy: Path, timeout: float, signer, namespace: str = "/") -> int:
-    done, rest = request_reload(policy, timeout, signer, namespace)
+def _reload_and_report(policy: Path, timeout: float, signer, args) -> int:
+    try:
+        done, rest = request_reload(policy, timeout, signer, args.namespace, args.ros_args)
+    except ValueError as err:  # a bad --ros-args part
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     if not done and not rest:
         print(
             f"trainer: no running agent found on ROS_DOMAIN_ID="

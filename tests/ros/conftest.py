@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
+import psutil
 import pytest
 
 from scalecomm_ros.domain import reserve_domain_id, ros_environment
@@ -26,6 +27,26 @@ from scalecomm_ros.domain import reserve_domain_id, ros_environment
 REPO = Path(__file__).resolve().parents[2]
 PYTHON = sys.executable
 TALKER = Path(__file__).with_name("talker.py")
+
+
+def child_pids(pid: int) -> set[int]:
+    """The processes ``pid`` started (a launcher's sim, agents and recorder)."""
+    try:
+        return {child.pid for child in psutil.Process(pid).children()}
+    except psutil.NoSuchProcess:
+        return set()
+
+
+def alive(pids) -> list[int]:
+    """Those of ``pids`` still running (a zombie has ended: it only waits to be reaped)."""
+    out = []
+    for pid in pids:
+        try:
+            if psutil.Process(pid).status() != psutil.STATUS_ZOMBIE:
+                out.append(pid)
+        except psutil.NoSuchProcess:
+            pass
+    return out
 
 
 def poll_until(predicate: Callable[[], object], timeout: float, what: str, every: float = 0.3):

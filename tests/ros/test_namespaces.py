@@ -103,3 +103,29 @@ def test_an_invalid_namespace_is_one_error_and_nothing_starts(ros_env):
         timeout=120,
     )
     _assert_one_line_error(run, "namespace '2fleet' is not a ROS namespace")
+
+
+def test_the_trainer_reloads_the_fleet_its_ros_args_put_it_in(procs, ros_env, tmp_path, policy):
+    """``trainer reload ... --ros-args -r __ns:=/fleet_a`` is ``--namespace fleet_a``: rclpy
+    reads the trainer's command line (it used to refuse --ros-args), and it asks the agents of
+    the namespace it is in."""
+    from tests.ros.test_nodes import REALTIME_SIM, _latched_json
+
+    in_a = ["-r", "__ns:=/fleet_a"]
+    procs(*CLI, "sim", "--ros-args", *REALTIME_SIM, "-p", "episode_steps:=100000", *in_a)
+    procs(*CLI, "agent", "--id", "0", "--mode", "realtime", "--policy", policy, "--ros-args", *in_a)
+    poll_until(
+        lambda: _latched_json(ros_env, "/fleet_a/amr_0/agent/status").get("live"), 90, "agent live"
+    )
+    second = tmp_path / "second.pt"
+    second.write_bytes(policy.read_bytes())
+    run = subprocess.run(
+        [*CLI, "trainer", "reload", str(second), "--timeout", "60", "--ros-args", *in_a],
+        env=ros_env,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "agents now on the new policy: [0]" in run.stdout, run.stdout

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.ros.conftest import PYTHON, REPO
+from tests.ros.conftest import PYTHON, REPO, alive, child_pids
 
 pytestmark = pytest.mark.ros
 
@@ -113,6 +113,22 @@ BAD_COMMANDS = {
     ),
     "trainer reload missing file": ([*CLI, "trainer", "reload", "{tmp}/nope.pt"], "no such"),
 }
+# Every ROS command reads --ros-args; a params file that is not there is one line, not rcl's
+# traceback, and nothing starts (the recorder writes no file).
+MISSING_PARAMS = ["--ros-args", "--params-file", "{tmp}/nope.yaml"]
+for _name, _command in {
+    "sim": ["sim", "--unsigned"],
+    "agent": ["agent", "--id", "0", "--unsigned"],
+    "agents": ["agents", "--ids", "0-2", "--unsigned"],
+    "topic list": ["topic", "list"],
+    "record": ["record", "-o", "{tmp}/bag"],
+    "trainer reload": ["trainer", "reload", SHIPPED],
+    "dashboard": ["dashboard", "--port", "0"],
+}.items():
+    BAD_COMMANDS[f"{_name} missing params file"] = (
+        [*CLI, *_command, *MISSING_PARAMS],
+        "Couldn't parse params file",
+    )
 
 
 @pytest.mark.parametrize("name", sorted(BAD_COMMANDS))
@@ -123,6 +139,8 @@ def test_bad_input_is_one_error_line_and_exit_2(name, tmp_path, ros_env):
     _assert_one_line_error(run, expect)
     if name == "table rows asked for only":
         assert "moco" not in run.stderr  # only the rows asked for are checked
+    if name == "record missing params file":
+        assert not (tmp_path / "bag").exists()
 
 
 def test_nothing_a_user_made_is_overwritten_without_asking(tmp_path, ros_env):
@@ -206,13 +224,11 @@ def untrained_policy_small(tmp_path_factory) -> Path:
 
 
 def _launch_children(proc, want: int, timeout: float = 90) -> set[int]:
-    from scalecomm_ros.launcher import child_pids
-
     deadline = time.monotonic() + timeout
     kids: set[int] = set()
     while time.monotonic() < deadline and len(kids) < want:
         time.sleep(0.5)
-        kids = set(child_pids(proc.pid))
+        kids = child_pids(proc.pid)
     assert len(kids) == want, kids
     return kids
 
@@ -227,17 +243,6 @@ def _wait_fleet_live(ros_env, robots: int, timeout: float = 90) -> None:
             return
         time.sleep(0.5)
     pytest.fail(f"the sim never listed {robots} live robots")
-
-
-def _alive(pids) -> list[int]:
-    out = []
-    for pid in pids:
-        try:
-            if "zombie" not in Path(f"/proc/{pid}/status").read_text():
-                out.append(pid)
-        except OSError:
-            pass
-    return out
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
@@ -261,9 +266,9 @@ def test_no_child_outlives_the_launcher(ros_env, tmp_path, untrained_policy_smal
         proc.send_signal(sig)
         out, _ = proc.communicate(timeout=60)
         deadline = time.monotonic() + 30
-        while _alive(kids) and time.monotonic() < deadline:
+        while alive(kids) and time.monotonic() < deadline:
             time.sleep(0.2)
-        assert not _alive(kids), (kids, out)
+        assert not alive(kids), (kids, out)
         if sig == signal.SIGTERM:
             assert proc.returncode == 143, out
             assert "KPIs (interrupted at episode 0, step" in out, out
@@ -272,7 +277,7 @@ def test_no_child_outlives_the_launcher(ros_env, tmp_path, untrained_policy_smal
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        for pid in _alive(kids):
+        for pid in alive(kids):
             os.kill(pid, signal.SIGKILL)
 
 

@@ -13,9 +13,8 @@ from pathlib import Path
 
 import pytest
 
-from scalecomm_ros.launcher import child_pids
 from tests.ros import bad_inputs
-from tests.ros.conftest import PYTHON, REPO, poll_until, run_probe
+from tests.ros.conftest import PYTHON, REPO, alive, child_pids, poll_until, run_probe
 
 pytestmark = pytest.mark.ros
 
@@ -162,7 +161,8 @@ def test_bad_input_is_dropped_counted_and_survived(procs, ros_env, untrained_pol
     )
     assert _wait_live(ros_env, 0)  # before anyone else publishes on its action topic
     bad = procs(PYTHON, Path(bad_inputs.__file__))
-    line = bad.wait_for_line(lambda line: line.startswith("done"), 90)
+    line = bad.wait_for_line(lambda line: line.startswith(("done", "not ")), 150)
+    assert line.startswith("done"), line
     step = int(line.split()[1])
     assert bad.wait(20) == 0
     want_agent = Counter(r for r, _ in bad_inputs.latents(step) + bad_inputs.observations(step))
@@ -173,8 +173,8 @@ def test_bad_input_is_dropped_counted_and_survived(procs, ros_env, untrained_pol
         return counts if all(counts.get(r, 0) >= n for r, n in want.items()) else None
 
     # Polled, not read after a fixed pause: when the counts go out depends on the free CPU.
-    poll_until(lambda: counted("/amr_0/agent/dropped", want_agent), 30, "the agent's drops")
-    poll_until(lambda: counted("/sim/dropped", want_sim), 30, "the sim's drops")
+    poll_until(lambda: counted("/amr_0/agent/dropped", want_agent), 120, "the agent's drops")
+    poll_until(lambda: counted("/sim/dropped", want_sim), 120, "the sim's drops")
     # Both still run, and the agent still decides.
     assert sim.popen.poll() is None and agent.popen.poll() is None
     before = _latched_json(ros_env, "/amr_0/agent/status").get("decisions", 0)
@@ -328,12 +328,12 @@ def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_p
         stderr=subprocess.STDOUT,
         text=True,
     )
+    kids: set[int] = set()
     try:
         deadline = time.monotonic() + 60
-        kids: set[int] = set()
         while time.monotonic() < deadline and len(kids) < 4:  # 3 agents, sim (no --record)
             time.sleep(0.5)
-            kids = set(child_pids(proc.pid))
+            kids = child_pids(proc.pid)
         assert len(kids) == 4, kids
         time.sleep(5)
         proc.send_signal(signal.SIGINT)
@@ -344,17 +344,12 @@ def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_p
         assert "(last episode)" not in out, out
         assert not (tmp_path / "fleet.key").exists()
         time.sleep(0.5)
-        alive = [
-            k
-            for k in kids
-            if Path(f"/proc/{k}").exists() and "zombie" not in Path(f"/proc/{k}/status").read_text()
-        ]
-        assert not alive, alive
+        assert not alive(kids), alive(kids)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-        for k in child_pids(proc.pid):
+        for k in alive(kids):  # what the launcher left behind, by the PIDs it started
             os.kill(k, signal.SIGKILL)
 
 
