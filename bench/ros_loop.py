@@ -334,15 +334,13 @@ def soak(args, folder: Path) -> int:
 def write_soak(out: Path, row: dict, rss: list, series: list, windows: list) -> None:
     """``<out>.json`` (the row and every series) and ``<out>.png``: agent memory, round-trip p99
     per 10 s window and missed actions over the soak, so growth or a queue building up shows."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     out.parent.mkdir(parents=True, exist_ok=True)
     payload = {"row": row, "agent_rss_mb": rss, "series": series, "windows": windows}
     out.with_suffix(".json").write_text(json.dumps(payload))
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    fig = Figure(figsize=(7, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     axes[0].plot([t for t, _ in rss], [m for _, m in rss])
     axes[0].set_ylabel("agent RSS [MB]")
     axes[0].set_ylim(bottom=0)
@@ -360,23 +358,20 @@ def write_soak(out: Path, row: dict, rss: list, series: list, windows: list) -> 
     )
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=110)
-    plt.close(fig)
 
 
 def write_page_soak(out: Path, row: dict, samples: list[dict]) -> None:
     """``<out>.json`` and ``<out>.png``: the dashboard's RSS, the page's JavaScript heap and the
     browser's RSS every 10 s of the soak, and the growth of each from 60 s to the end."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     keys = ("dashboard_rss_mb", "js_heap_mb", "browser_rss_mb")
     warm = [s for s in samples if s["t"] >= 60.0] or samples
     growth = {k: 100.0 * (warm[-1][k] / warm[0][k] - 1.0) if warm[0][k] else None for k in keys}
     out.with_suffix(".json").write_text(json.dumps({"row": row, "samples": samples,
                                                     "growth_pct_from_60s": growth}))  # fmt: skip
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    fig = Figure(figsize=(7, 7))
+    axes = fig.subplots(3, 1, sharex=True)
     labels = ("dashboard RSS [MB]", "page JS heap [MB]", "browser RSS [MB]")
     for ax, key, label in zip(axes, keys, labels, strict=True):
         ax.plot([s["t"] for s in samples], [s[key] for s in samples])
@@ -386,7 +381,6 @@ def write_page_soak(out: Path, row: dict, samples: list[dict]) -> None:
     fig.suptitle(f"dashboard open over the soak: {row['robots']} robots, realtime 10 Hz")
     fig.tight_layout()
     fig.savefig(out.with_suffix(".png"), dpi=110)
-    plt.close(fig)
     print(
         "dashboard soak, growth from 60 s to the end: "
         + ", ".join(f"{k} {_fmt(v, '+.1f')} %" for k, v in growth.items())

@@ -118,3 +118,17 @@ def test_layers_point_down():
         for m, tops in _third_party("policies").items()
         if {"rclpy", "scalecomm_ros", "scalecomm_msgs"} & set(tops)
     ]
+
+
+def test_no_code_switches_the_matplotlib_backend_or_uses_pyplot():
+    """Figures are ``matplotlib.figure.Figure`` objects with their own canvas: nothing the
+    library or a benchmark does changes the backend or the pyplot state of whoever imports it."""
+    found = []
+    for folder in (*PACKAGES, "bench", "tools"):
+        for path in (ROOT / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                names = _imported(node, "", False)
+                called = isinstance(node, ast.Call) and ast.unparse(node.func) == "matplotlib.use"
+                if called or any(n.startswith("matplotlib.pyplot") for n in names):
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}")
+    assert found == []
