@@ -84,12 +84,6 @@ class WarehouseNetConfig:
     proto_temperature: float = 0.1
     """Temperature t of the soft prototype assignment q in B."""
 
-    def __post_init__(self):
-        for name in ("task_bias_beta", "proto_temperature"):
-            value = getattr(self, name)
-            if isinstance(value, (str, int)) and not isinstance(value, bool):
-                setattr(self, name, float(value))  # YAML reads 1e-1 as a string
-
 
 class WarehouseBody(nn.Module):
     """The warehouse network around a communication method (see the module docstring)."""

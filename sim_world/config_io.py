@@ -88,6 +88,23 @@ def config_to_dict(cfg: Any) -> dict[str, Any]:
     return plain(dataclasses.asdict(cfg))
 
 
+def read_yaml_mapping(path: str | Path, what: str, error: type[Exception] = ValueError) -> dict:
+    """The mapping in the YAML file at ``path`` (an empty file: ``{}``); a file that is missing,
+    unreadable, not YAML or not a mapping is one line, ``<what> <path>: <why>``, as ``error``."""
+    try:
+        with open(path) as f:
+            loaded = yaml.safe_load(f)
+    except OSError as err:
+        raise error(f"{what} {path}: {err.strerror}") from None
+    except yaml.YAMLError as err:
+        raise error(f"{what} {path}: not valid YAML ({' '.join(str(err).split())})") from None
+    if loaded is None:
+        return {}
+    if not isinstance(loaded, dict):
+        raise error(f"{what} {path}: expected a mapping of fields")
+    return loaded
+
+
 def load_config(
     cls: type[T],
     path: str | Path | None = None,
@@ -100,16 +117,7 @@ def load_config(
     """
     data: dict[str, Any] = copy.deepcopy(base) if base else {}
     if path is not None:
-        try:
-            with open(path) as f:
-                loaded = yaml.safe_load(f) or {}
-        except OSError as err:
-            raise ValueError(f"config file {path}: {err.strerror}") from None
-        except yaml.YAMLError as err:
-            raise ValueError(f"config file {path}: not valid YAML ({err})") from None
-        if not isinstance(loaded, dict):
-            raise ValueError(f"config file {path}: expected a mapping of fields")
-        _merge(data, loaded)
+        _merge(data, read_yaml_mapping(path, "config file"))
     for item in overrides:
         apply_override(data, item)
     return config_from_dict(cls, data)

@@ -144,12 +144,11 @@ class WarehouseLayout:
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> WarehouseLayout:
-        import yaml
+        from sim_world.config_io import read_yaml_mapping
 
-        with open(path) as f:
-            data = yaml.safe_load(f)
-        if not isinstance(data, dict):
-            raise LayoutError(f"{path}: expected a mapping of layout fields")
+        data = read_yaml_mapping(path, "layout file", LayoutError)
+        if not data:
+            raise LayoutError(f"layout file {path}: expected a mapping of layout fields")
         data.setdefault("name", Path(path).stem)
         return cls.from_dict(data)
 

@@ -79,6 +79,20 @@ def test_unknown_layout_name_says_what_exists():
         WarehouseLayout.from_dict({**load_layout("small").to_dict(), "colour": "red"})
 
 
+@pytest.mark.parametrize(
+    ("text", "why"),
+    [("shelves: [1, 2\nwidth: 3\n", "not valid YAML"), ("- 1\n- 2\n", "expected a mapping"),
+     ("", "expected a mapping")],
+)  # fmt: skip
+def test_a_layout_file_that_is_not_a_layout_is_one_line_naming_it(tmp_path, text, why):
+    """The layout loader reads YAML with the config loader's helper: the same one-line errors."""
+    path = tmp_path / "mine.yaml"
+    path.write_text(text)
+    with pytest.raises(LayoutError, match=f"layout file {path}: {why}") as caught:
+        load_layout(str(path))
+    assert "\n" not in str(caught.value)
+
+
 def _dijkstra(grid: NavigationGrid, target: int) -> np.ndarray:
     """Plain heapq Dijkstra on the same 8-connected grid, as the reference."""
     rows, cols = grid.rows, grid.cols
