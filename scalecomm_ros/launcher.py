@@ -322,6 +322,16 @@ class _Progress:
             self.spin(0.05)
         return False
 
+    def await_final_sim_status(self, timeout_s: float) -> bool:
+        """Spin until the sim's last status (the one with the run's ``kpis``, sent as it ends)
+        has been taken: the sim process may be gone before this executor got to it."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.sim_status and "kpis" in self.sim_status[-1]:
+                return True
+            self.spin(0.05)
+        return False
+
     def _on_kpi(self, msg) -> None:
         done = msg.episode * msg.episode_length + msg.step
         self.bar.update(max(0, done - self.bar.n))
@@ -464,6 +474,7 @@ def run(args) -> int:
             # The JSON report holds every agent's counters at the end; their status timer
             # fires every 2 s, so this waits 1 s on average, and only when asked for JSON.
             progress.await_agent_statuses(time.monotonic(), timeout_s=3.0)
+            progress.await_final_sim_status(timeout_s=5.0)
     except (KeyboardInterrupt, ExternalShutdownException):
         interrupted = 130
     except Terminated:

@@ -39,6 +39,7 @@ import time
 import numpy as np
 import rclpy
 from builtin_interfaces.msg import Time
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from scalecomm_msgs.msg import Action, Kpi, Observation, StepLabels
@@ -525,6 +526,10 @@ class SimNode(Node):
         return [diagnostics.status(name, "scalecomm sim", problems, ok, counters)]
 
     def _shutdown(self) -> None:
+        # The run's last KPI and status out before the process goes: a reliable message that is
+        # not acknowledged when its writer leaves is lost, and under load that takes seconds.
+        for pub in (self.kpi_pub, self.status_pub):
+            pub.wait_for_all_acked(Duration(seconds=5.0))
         rclpy.try_shutdown()
 
     def publish_state(self) -> None:
