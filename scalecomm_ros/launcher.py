@@ -76,6 +76,9 @@ class ProcessGroup:
         return child
 
     def stop(self, children: list[Child], grace_s: float = 5.0) -> None:
+        # Popen's own wait, not psutil.wait_procs: psutil would reap the children behind
+        # Popen's back, which then reports them as exited 0, and failed() could no longer tell
+        # a child that needed SIGKILL from one that ended well.
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             alive = [c for c in children if c.proc.poll() is None]
             if not alive:
