@@ -44,28 +44,24 @@ from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
 import torch
 from torch import Tensor, nn
 
-from policies.methods.base import WIRE_FORMS, bits_to_symbol
+from policies.methods.base import bits_to_symbol
 from policies.policy import CommPolicy
+from policies.policy_file import (  # noqa: F401 - the names this module always offered
+    DEFAULT_POLICY,
+    DEFAULT_POLICY_DIR,
+    EXTRA_FILES,
+    POLICY_FORMAT,
+    WIRE_FORMS,
+    PolicyFile,
+    PolicyFileError,
+    PolicyLayoutError,
+    check_layout,
+    checked_policy_file,
+    find_policy_file,
+)
 from sim_world.obs_layout import ObservationLayout
 
-POLICY_FORMAT = "scalecomm-policy/3"
-"""3: any method (its wire form), memory state in and out, flat observations, robot ids.
-2: the SCALE-COMM network alone, four observation arrays."""
-EXTRA_FILES = ("layout.json", "metadata.json")
-DEFAULT_POLICY_DIR = Path(__file__).resolve().parent / "default_policy"
-"""Where the shipped policy files are."""
-DEFAULT_POLICY = DEFAULT_POLICY_DIR / "scalecomm_small.pt"
-"""The shipped policy of the default world (``small``); agents pick theirs by layout with
-:func:`find_default_policy`."""
 WIRE_CODES = {name: code for code, name in enumerate(WIRE_FORMS)}
-
-
-class PolicyFileError(ValueError):
-    """A policy file is missing, unreadable, corrupt or lacks its metadata."""
-
-
-class PolicyLayoutError(PolicyFileError):
-    """A policy file was trained for another observation layout than the world's."""
 
 
 class ExportedPolicy(nn.Module):
@@ -207,33 +203,16 @@ def _quiet_jit():
 
 
 @dataclass
-class LoadedPolicy:
-    """A checked policy file: the TorchScript module, its layout and metadata."""
+class LoadedPolicy(PolicyFile):
+    """A checked policy file with its TorchScript module."""
 
-    module: torch.jit.ScriptModule
-    layout: ObservationLayout
-    metadata: dict
-    path: Path
-
-    @property
-    def wire(self) -> str:
-        return self.metadata["wire"]
-
-    @property
-    def token_mode(self) -> bool:
-        return self.wire == "token"
-
-    @property
-    def state_dim(self) -> int:
-        return int(self.metadata["state_dim"])
-
-    @property
-    def recurrent(self) -> bool:
-        return self.metadata.get("memory", "none") != "none"
+    module: torch.jit.ScriptModule | None = None
+    """The loaded TorchScript archive (eval mode, CPU)."""
 
     @property
     def codebook(self) -> Tensor:
-        return torch.tensor(self.metadata["codebook"], dtype=torch.float32)
+        """The codebook (P, d) as a tensor."""
+        return torch.from_numpy(self.codebook_array)
 
 
 def load_policy(
@@ -255,44 +234,18 @@ def load_policy(
     except Exception as err:  # torch raises RuntimeError / ValueError / zipfile errors
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise PolicyFileError(f"{path}: not a readable TorchScript policy file ({first})") from err
-    try:
-        layout_dict = json.loads(files["layout.json"])
-        metadata = json.loads(files["metadata.json"])
-    except (ValueError, TypeError) as err:
-        raise PolicyFileError(f"{path}: policy metadata missing or corrupt ({err})") from err
-    if not isinstance(layout_dict, dict) or metadata.get("format") != POLICY_FORMAT:
-        found = metadata.get("format") if isinstance(metadata, dict) else None
-        raise PolicyFileError(
-            f"{path}: policy file format {found!r}, this code reads "
-            f"{POLICY_FORMAT!r}; re-export it from its checkpoint (scalecomm export --ckpt)"
-        )
-    if metadata.get("wire") not in WIRE_FORMS:
-        raise PolicyFileError(f"{path}: policy metadata names no known wire form")
-    try:
-        layout = ObservationLayout.from_dict(layout_dict)
-    except (ValueError, TypeError) as err:
-        raise PolicyLayoutError(
-            f"{path}: its observation layout "
-            f"{layout_dict.get('version')!r} is unreadable here ({err})"
-        ) from None
-    loaded = LoadedPolicy(module.eval(), layout, metadata, path)
+    checked = checked_policy_file(path, files)
+    loaded = LoadedPolicy(checked.layout, checked.metadata, path, module.eval())
     if expected_layout is not None:
         check_layout(loaded, expected_layout)
     return loaded
 
 
-def check_layout(policy: LoadedPolicy, expected: ObservationLayout | dict) -> None:
-    """PolicyLayoutError naming every difference if ``policy`` was trained for another layout."""
-    world = (
-        expected
-        if isinstance(expected, ObservationLayout)
-        else ObservationLayout.from_dict(expected)
-    )
-    diff = world.differences(policy.layout.to_dict())
-    if diff:
-        raise PolicyLayoutError(
-            f"{policy.path} was trained for another observation layout: " + "; ".join(diff)
-        )
+def with_module(policy: PolicyFile) -> LoadedPolicy:
+    """``policy`` with its TorchScript module loaded (itself if it has one)."""
+    if isinstance(policy, LoadedPolicy) and policy.module is not None:
+        return policy
+    return load_policy(policy.path, policy.layout)
 
 
 def find_default_policy(
@@ -300,37 +253,10 @@ def find_default_policy(
     layout_name: str = "",
     folder: str | Path = DEFAULT_POLICY_DIR,
 ) -> LoadedPolicy:
-    """The shipped policy file (``folder/*.pt``) whose stored observation layout equals the
-    world's; files are tried in name order, so the choice is the same on every robot.
-
-    ``layout_name`` (the world's layout preset, e.g. ``large``) only makes the error say which
-    training command would produce a fitting file. Unreadable files are skipped (and named in
-    the error when nothing fits).
+    """:func:`policies.policy_file.find_policy_file`, loaded: the shipped policy file whose
+    stored observation layout equals the world's.
 
     Raises:
         PolicyLayoutError: no file fits; the message lists what is there and what to do next.
     """
-    world = layout if isinstance(layout, ObservationLayout) else ObservationLayout.from_dict(layout)
-    folder = Path(folder)
-    seen = []
-    for path in sorted(folder.glob("*.pt")):
-        try:
-            loaded = load_policy(path)
-        except PolicyFileError as err:
-            seen.append(f"{path.name} (unreadable: {err})")
-            continue
-        if not world.differences(loaded.layout.to_dict()):
-            return loaded
-        width, height = loaded.layout.width, loaded.layout.height
-        seen.append(f"{path.name} ({loaded.layout.version}, {width:g} x {height:g} m floor)")
-    name = layout_name or "LAYOUT"
-    raise PolicyLayoutError(
-        f"no policy in {folder} fits the running world's observation layout "
-        f"({world.version}, {world.width:g} x {world.height:g} m floor, K={world.num_candidates}"
-        f"{f', layout {layout_name!r}' if layout_name else ''}); there: "
-        f"{', '.join(seen) or 'nothing'}. Pass --policy FILE, or train and export one: "
-        f"scalecomm train --env warehouse --layout {name} --out runs/train/{name} && scalecomm "
-        f"export --ckpt runs/train/{name}/checkpoint.pt --out {folder}/scalecomm_{name}.pt "
-        f"(or, to try the stack untrained: scalecomm export --untrained --layout {name} "
-        "--out FILE)"
-    )
+    return with_module(find_policy_file(layout, layout_name, folder))

@@ -1,9 +1,11 @@
 """Running a policy file for one agent, and the in-process twin of a lockstep ROS run.
 
 :class:`PolicyRuntime` is what an agent node holds: a checked policy file
-(:func:`policies.export.load_policy`), the greedy action of its logits, the message it sends and
-how a received message (a vector, or a prototype id in token mode) becomes the vector the policy
-attends over. :func:`run_lockstep_episode` plays a whole episode in-process with exactly the
+(:mod:`policies.policy_file`) executed by one of the runtimes of :mod:`policies.inference`
+(TorchScript or ONNX Runtime), the greedy action of its logits, the message it sends and how a
+received message (a vector, or a prototype id in token mode) becomes the vector the policy
+attends over. Nothing here imports torch: an agent on the ONNX path runs without it.
+:func:`run_lockstep_episode` plays a whole episode in-process with exactly the
 message timing of a lockstep ROS run (agents act on step t with the peers' step t-1 messages), so
 the two can be compared KPI for KPI.
 """
@@ -13,16 +15,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import torch
 
-from policies.export import (
+from policies.inference import DEFAULT_RUNTIME, check_runtime, open_forward
+from policies.peer_inbox import PeerInbox
+from policies.policy_file import (
     DEFAULT_POLICY,
+    PolicyFile,
     PolicyFileError,
     check_layout,
-    find_default_policy,
-    load_policy,
+    find_policy_file,
+    read_policy_file,
 )
-from policies.peer_inbox import PeerInbox
 from sim_world.config import WarehouseConfig
 from sim_world.obs_layout import ObservationLayout
 from sim_world.world import Warehouse
@@ -37,15 +40,15 @@ def default_policy_path() -> Path:
 
 def resolve_policy(
     path, layout: ObservationLayout, layout_name: str = "", folder=None
-) -> PolicyRuntime:
+) -> PolicyFile:
     """The policy file an agent runs: ``path`` checked against ``layout``, or with no path the
-    shipped policy whose layout equals it (:func:`policies.export.find_default_policy`).
+    shipped policy whose layout equals it (:func:`policies.policy_file.find_policy_file`).
     Raises :class:`PolicyError` in one line that says what to do next."""
     if path:
-        return load_policy(path, layout)
+        return read_policy_file(path, layout)
     if folder is None:
-        return find_default_policy(layout, layout_name)
-    return find_default_policy(layout, layout_name, folder)
+        return find_policy_file(layout, layout_name)
+    return find_policy_file(layout, layout_name, folder)
 
 
 class PolicyRuntime:
@@ -56,16 +59,21 @@ class PolicyRuntime:
     codebook holds prototypes may be run ``token=True``, sending only the nearest prototype id
     (receivers then attend over the codebook row, as a token-trained policy does)."""
 
-    def __init__(self, loaded, token: bool):
+    def __init__(self, loaded: PolicyFile, token: bool, forward=None):
         self.loaded = loaded
-        self.module = loaded.module
+        self.forward = forward
+        """The forward pass (:mod:`policies.inference`): TorchScript or ONNX Runtime."""
+        self.runtime = forward.name if forward is not None else ""
+        """Which runtime executes it: ``torchscript`` or ``onnx``."""
+        self.module = getattr(forward, "module", None)
+        """The TorchScript module (None on the ONNX path)."""
         self.path = loaded.path
         meta = loaded.metadata
         self.method = meta["method"]
         self.file_wire = meta["wire"]
         self.wire = "token" if token and self.file_wire in ("unit", "token") else self.file_wire
         self.token = self.wire == "token"
-        self.codebook = loaded.codebook.numpy().astype(np.float32)
+        self.codebook = loaded.codebook_array
         self.message_dim = int(meta["message_dim"])
         self.state_dim = int(meta["state_dim"])
         self.recurrent = meta.get("memory", "none") != "none"
@@ -75,21 +83,40 @@ class PolicyRuntime:
 
     @classmethod
     def load(
-        cls, path, layout: ObservationLayout, token: bool = False, one_thread: bool = True
+        cls,
+        path,
+        layout: ObservationLayout,
+        token: bool = False,
+        one_thread: bool = True,
+        runtime: str = DEFAULT_RUNTIME,
+        warn=None,
     ) -> PolicyRuntime:
-        """Load and check ``path`` against ``layout``; raises :class:`PolicyError` in one line."""
-        return cls.from_loaded(load_policy(path), layout, token, one_thread)
+        """Load and check ``path`` against ``layout`` and open it on ``runtime``
+        (:data:`policies.inference.RUNTIMES`); raises :class:`PolicyError` in one line."""
+        check_runtime(runtime)
+        if runtime == "torchscript":
+            from policies.export import load_policy
+
+            return cls.from_loaded(load_policy(path), layout, token, one_thread, runtime, warn)
+        return cls.from_loaded(read_policy_file(path), layout, token, one_thread, runtime, warn)
 
     @classmethod
     def from_loaded(
-        cls, loaded, layout: ObservationLayout, token: bool = False, one_thread: bool = True
+        cls,
+        loaded: PolicyFile,
+        layout: ObservationLayout,
+        token: bool = False,
+        one_thread: bool = True,
+        runtime: str = DEFAULT_RUNTIME,
+        warn=None,
     ) -> PolicyRuntime:
-        """A runtime of an already loaded policy file, checked against the world's ``layout``;
-        ``one_thread``: torch runs on one thread (an agent: several share the machine)."""
+        """A runtime of an already read policy file, checked against the world's ``layout``;
+        ``one_thread``: torch runs on one thread (an agent: several share the machine);
+        ``runtime``: how its forward pass is executed (``warn`` gets the one line that says
+        why the ONNX path fell back to TorchScript)."""
         check_layout(loaded, layout)
-        if one_thread:
-            torch.set_num_threads(1)
-        runtime = cls(loaded, token)
+        forward = open_forward(loaded, runtime, one_thread, warn)
+        runtime = cls(loaded, token, forward)
         runtime.layout = layout
         runtime.warm_up(layout)
         return runtime
@@ -150,7 +177,6 @@ class PolicyRuntime:
         )
         return int(actions[0]), messages[0], int(symbols[0]), states[0]
 
-    @torch.no_grad()
     def act_batch(
         self,
         obs: dict[str, np.ndarray],
@@ -163,27 +189,14 @@ class PolicyRuntime:
         peer messages (B, P, d), mask (B, P), memory (B, S) -> actions (B,), messages (B, d),
         symbols (B,), memory (B, S).
 
-        The TorchScript graph runs unoptimised: the profiling executor would re-specialise and
-        fuse the graph after its first calls, which costs ~100 ms at the first decisions (a
-        lockstep stall) and lets two processes that made different numbers of calls round
-        differently. At this model size the plain interpreter is as fast (measured). Row b
-        equals the same robot alone up to float rounding (about 1e-7: a batched matrix product
-        accumulates in another order)."""
+        Row b equals the same robot alone up to float rounding (about 1e-7: a batched matrix
+        product accumulates in another order). The greedy action is the first largest logit
+        (numpy's argmax, as torch's)."""
         flat = self.layout.flatten(obs)
-        with torch.jit.optimized_execution(False):
-            logits, message, symbol, state = self.module(
-                torch.from_numpy(np.ascontiguousarray(flat, dtype=np.float32)),
-                torch.from_numpy(np.asarray(robots, dtype=np.int64)),
-                torch.from_numpy(np.ascontiguousarray(peer_messages, dtype=np.float32)),
-                torch.from_numpy(np.ascontiguousarray(peer_mask, dtype=bool)),
-                torch.from_numpy(np.ascontiguousarray(states, dtype=np.float32)),
-            )
-        return (
-            torch.argmax(logits, dim=-1).numpy(),
-            message.numpy(),
-            symbol.numpy(),
-            state.numpy(),
+        logits, message, symbol, state = self.forward(
+            flat, robots, peer_messages, peer_mask, states
         )
+        return np.argmax(logits, axis=-1), message, symbol, state
 
 
 def run_lockstep_episode(
@@ -245,6 +258,8 @@ def export_untrained_policy(
     ``world``: the warehouse, or only its observation layout (enough for a policy whose agents
     share one network)."""
     from dataclasses import replace
+
+    import torch
 
     from policies.envs import env_spec
     from policies.export import export_policy

@@ -42,7 +42,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-WIRE_FORMS = ("none", "unit", "token", "bits")
+from policies.policy_file import WIRE_FORMS  # noqa: F401 - read without torch by the agent
+
 MAX_BITS = 15
 """A ``bits`` message travels as one int16 symbol (``LatentMessage.prototype_id``)."""
 
