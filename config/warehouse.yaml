@@ -17,6 +17,9 @@
     policy_dir: ""
     # lockstep (wait for the peers' t-1 messages) or realtime (read-only)
     mode: "lockstep"
+    # how the policy file runs: torchscript, onnx (ONNX Runtime, its checked copy) or auto
+    # (the faster as measured: onnx) (read-only)
+    runtime: "auto"
     # continuous: the policy file's own wire (a unit vector, bits or nothing); token: a
     # unit-vector policy sends only its nearest prototype id (read-only)
     message_mode: "continuous"

@@ -107,7 +107,10 @@ def evaluate_policy_file(
     the file's own wire. ``mask_peers``: no robot ever hears a peer.
     """
     spec = env_spec("warehouse", config)
-    runtime = PolicyRuntime.load(path, spec.layout, token=bool(token), one_thread=False)
+    # TorchScript: the evaluation batches every world's robots through the module itself.
+    runtime = PolicyRuntime.load(
+        path, spec.layout, token=bool(token), one_thread=False, runtime="torchscript"
+    )
     return run_learned(runtime, spec, episodes, seed, greedy=not sample, mask_peers=mask_peers)
 
 

@@ -5,9 +5,11 @@ An :class:`AgentHost` serves one or more robots in one process. Per robot it sub
 ``amr_<id>/agent/dropped``, exactly the topics a standalone agent has, so a peer cannot tell a
 hosted robot from a standalone one. For all its robots together it has one subscription to
 ``scalecomm/latent`` (not one per robot: all-to-all traffic would grow as N^2 per process) and
-runs one batched TorchScript forward pass for the robots that can decide. Every name is relative
-to the fleet's namespace (:mod:`scalecomm_ros.common`); the node is ``agent_<id>`` for one robot
-and ``agent_host_<first>_<last>`` for a host, names a parameters file can address.
+runs one batched forward pass for the robots that can decide, on TorchScript or ONNX Runtime
+(``--runtime``, :mod:`policies.inference`; on the ONNX path the process never imports torch).
+Every name is relative to the fleet's namespace (:mod:`scalecomm_ros.common`); the node is
+``agent_<id>`` for one robot and ``agent_host_<first>_<last>`` for a host, names a parameters
+file can address.
 
 Start-up: wait for the sim's ``sim/layout`` (the world it runs), check the robot ids against it,
 load the policy (``--policy``, or the shipped ``policies/default_policy/*.pt`` whose layout equals
@@ -44,8 +46,9 @@ from rclpy.node import Node
 from scalecomm_msgs.msg import Action, LatentMessage, Observation
 from std_msgs.msg import String
 
-from policies.export import load_policy
+from policies.inference import RUNTIMES, check_runtime
 from policies.peer_inbox import PeerInbox, lockstep_messages, step_problem
+from policies.policy_file import read_policy_file
 from policies.runtime import PolicyError, PolicyRuntime, resolve_policy
 from scalecomm_ros import diagnostics, fleet_key, wire
 from scalecomm_ros.common import (
@@ -125,12 +128,19 @@ class Robot:
 
     def status(self, host) -> dict:
         lat = np.asarray(self.latencies) * 1e3
+        forward = np.asarray(host.forward_times) * 1e3
         return {
             "agent_id": self.id,
             "live": self.granted and self.ready,
             "decisions": self.decisions,
             "peer_wait_expired": self.peer_wait_expired,
             "policy": str(host.policy.path) if host.policy else "",
+            "runtime": host.policy.runtime if host.policy else "",
+            # The light agent's promise (ONNX path): this process never imported torch.
+            "torch_imported": "torch" in sys.modules,
+            # The batched forward pass alone (a host's robots share it) [ms].
+            "forward_ms_median": float(np.median(forward)) if len(forward) else None,
+            "forward_ms_p99": float(np.percentile(forward, 99)) if len(forward) else None,
             "instance": host.instance,
             "hosted_robots": len(host.robots),
             "dropped": self.drops.counts,
@@ -173,9 +183,10 @@ class AgentHost(Node):
         self.exit_error: tuple[int, str] | None = None  # set by a callback: stop with this
         self.instance = os.urandom(8).hex()
         self.robots = {i: Robot(i) for i in ids}
+        self.forward_times: deque = deque(maxlen=1000)  # seconds per batched forward pass
         # A named file is checked now (missing, corrupt); its layout once the sim is known.
         path = self.params["policy_path"]
-        self.policy_file = load_policy(path) if path else None
+        self.policy_file = read_policy_file(path) if path else None
         self.policy: PolicyRuntime | None = None
         self.obs_layout = None
         self.session = None
@@ -223,9 +234,16 @@ class AgentHost(Node):
             raise PolicyError(
                 f"message_mode must be continuous or token, got {p['message_mode']!r}"
             )
+        try:
+            check_runtime(p["runtime"])
+        except ValueError as err:
+            raise PolicyError(str(err)) from None
         self.params = p
         # Every live one is read where it is used: applying it is updating self.params.
         live_parameter_callback(self, PARAMETERS, p, lambda _n, _v: None, self._parameter_set)
+
+    def _warn(self, text: str) -> None:
+        self.get_logger().warning(text)
 
     def _parameter_set(self, name: str) -> None:
         self.get_logger().info(f"parameter {name} is now {self.params[name]!r}")
@@ -336,7 +354,10 @@ class AgentHost(Node):
         token = self.params["message_mode"] == "token"
         folder = self.params["policy_dir"] or None
         loaded = self.policy_file or resolve_policy(None, layout, info["layout_name"], folder)
-        self.policy = PolicyRuntime.from_loaded(loaded, layout, token=token)
+        self.policy = PolicyRuntime.from_loaded(
+            loaded, layout, token=token, runtime=self.params["runtime"], warn=self._warn
+        )
+        self.get_logger().info(f"{self._names()}: {loaded.path} runs on {self.policy.runtime}")
         self.obs_layout, self.num_robots, self.session = layout, robots, info["session"]
         self.waiting_timer.cancel()
         self.waiting_timer = self.create_timer(10.0, self._still_waiting)
@@ -612,7 +633,11 @@ class AgentHost(Node):
             return
         try:
             new = PolicyRuntime.load(
-                path, self.obs_layout, token=self.params["message_mode"] == "token"
+                path,
+                self.obs_layout,
+                token=self.params["message_mode"] == "token",
+                runtime=self.params["runtime"],
+                warn=self._warn,
             )
         except PolicyError as err:
             self.get_logger().error(f"reload refused, keeping {self.policy.path}: {err}")
@@ -724,7 +749,9 @@ class AgentHost(Node):
         masks = np.stack([k for _, _, k, _ in batch])
         ids = np.array([robot.id for robot, _, _, _ in batch], dtype=np.int64)
         memory = np.stack([self._memory_of(robot, int(m.episode)) for robot, m, _, _ in batch])
+        started = time.perf_counter()
         actions, messages, symbols, memory = self.policy.act_batch(obs, ids, vectors, masks, memory)
+        self.forward_times.append(time.perf_counter() - started)
         for (robot, msg, _, _), action, message, symbol, state in zip(
             batch, actions, messages, symbols, memory, strict=True
         ):
@@ -930,6 +957,13 @@ def build_arg_parser(prog: str | None = None, many: bool = False) -> argparse.Ar
         "--token", action="store_true", help="send the codebook prototype id only (empty latent)"
     )
     parser.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default=None,
+        help="how the policy file runs: torchscript, onnx (ONNX Runtime, a checked copy of the "
+        "file; no torch in the process) or auto (the faster as measured: onnx) (default: auto)",
+    )
+    parser.add_argument(
         "--executor",
         choices=("events", "single"),
         default="events",
@@ -947,6 +981,8 @@ def _overrides(args) -> dict:
         out["mode"] = args.mode
     if args.token:
         out["message_mode"] = "token"
+    if args.runtime:
+        out["runtime"] = args.runtime
     return out
 
 

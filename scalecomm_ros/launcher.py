@@ -32,6 +32,7 @@ from pathlib import Path
 
 from rclpy.executors import ExternalShutdownException
 
+from policies.inference import RUNTIMES
 from scalecomm_ros.domain import DISCOVERY_RANGES, reserve_domain_id, ros_environment
 from scalecomm_ros.help_format import DefaultsHelpFormatter
 from sim_world.arguments import number
@@ -124,6 +125,12 @@ def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
         "--policy", help="TorchScript policy (default: the shipped one whose layout fits)"
     )
     parser.add_argument("--token", action="store_true", help="agents send prototype ids only")
+    parser.add_argument(
+        "--runtime",
+        choices=RUNTIMES,
+        default="auto",
+        help="how the agents run the policy file (scalecomm agent --runtime)",
+    )
     parser.add_argument(
         "--agents-per-process",
         type=count(),
@@ -218,6 +225,7 @@ def _agent_commands(args) -> list[tuple[str, list[str]]]:
         common += ["--policy", args.policy]
     if args.token:
         common += ["--token"]
+    common += ["--runtime", args.runtime]
     if args.unsigned:
         common += ["--unsigned"]
     if args.latent_drop or args.latent_delay:
@@ -399,6 +407,13 @@ def check_run(args) -> str:
                 "dashboard?); choose another"
             )
     policy = resolve_policy(args.policy, observation_layout_of(world), layout.name)
+    if args.runtime != "torchscript":
+        # Made and checked once here, so the agents find the copy instead of each making it.
+        from policies.inference import onnx_forward
+
+        _, why = onnx_forward(policy)
+        if why:
+            print(f"launch: warning: {policy.path}: the agents run it on TorchScript: {why}")
     return str(policy.path)
 
 

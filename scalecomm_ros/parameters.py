@@ -124,6 +124,11 @@ AGENT_PARAMETERS: dict[str, Param] = {
         "", "folder of policy files to pick from by layout ('' = policies/default_policy)"
     ),
     "mode": Param("lockstep", "lockstep (wait for the peers' t-1 messages) or realtime"),
+    "runtime": Param(
+        "auto",
+        "how the policy file runs: torchscript, onnx (ONNX Runtime, its checked copy) or auto "
+        "(the faster as measured: onnx)",
+    ),
     "message_mode": Param(
         "continuous",
         "continuous: the policy file's own wire (a unit vector, bits or nothing); token: a "
