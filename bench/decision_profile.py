@@ -1,29 +1,63 @@
 """Where an agent's decision time goes, piece by piece, without ROS's executor around it.
 
-    python bench/decision_profile.py [--layout small] [--repeats 2000]
+    python bench/decision_profile.py [--layout small] [--repeats 2000] [--batch 1]
+        [--runtimes torchscript onnx] [--cadence-calls 400]
 
 The agent node's path from an accepted observation to its published action (``try_act`` ->
 ``_decide`` -> ``_publish_decision``), each piece timed alone in this process on the shipped
 policy of the layout: the peers' messages from the inbox, the observation arrays out of the
-message, the TorchScript forward pass, building and signing the latent message and the action.
+message, the forward pass on each runtime (:mod:`policies.inference`: TorchScript, ONNX
+Runtime), building and signing the latent message and the action.
 What the sum leaves of the measured decision latency (``bench/ros_loop.py``) is rclpy: the
 executor's dispatch and ``publish`` into DDS, which this script times with a publisher on a
-local ROS domain with no readers. The forward pass is timed twice: back to back, and once per
-100 ms as an agent calls it (between two observations its caches go cold).
+local ROS domain with no readers. The forward pass is timed twice per runtime: back to back, and
+once per 100 ms as an agent calls it (between two observations its caches go cold), the runtimes
+taking turns call by call so that both see the same machine; each as wall time and as the
+calling thread's CPU time (what a busy machine's preemption does not inflate), and the ratio of
+each runtime's p99 to TorchScript's in the same run. ``--batch N``: N robots in one forward pass
+(an agent host's), robot ids 0..N-1 of the layout.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+
+def at_cadence(fns: dict, calls: int, gap: float = 0.1) -> dict[str, dict[str, float]]:
+    """Each of ``fns`` called ``calls`` times, one call every ``gap`` s, taking turns (the same
+    machine for all): name -> median and p99 of wall and thread CPU time [us]."""
+    for fn in fns.values():
+        for _ in range(20):
+            fn()
+    wall = {name: np.empty(calls) for name in fns}
+    cpu = {name: np.empty(calls) for name in fns}
+    for i in tqdm(range(calls), desc="one call per 100 ms", leave=False):
+        for name, fn in fns.items():
+            time.sleep(gap / len(fns))
+            start, start_cpu = time.perf_counter(), time.thread_time()
+            fn()
+            wall[name][i] = time.perf_counter() - start
+            cpu[name][i] = time.thread_time() - start_cpu
+    return {
+        name: {
+            "wall_median": float(np.median(wall[name]) * 1e6),
+            "wall_p99": float(np.percentile(wall[name], 99) * 1e6),
+            "cpu_median": float(np.median(cpu[name]) * 1e6),
+            "cpu_p99": float(np.percentile(cpu[name], 99) * 1e6),
+        }
+        for name in fns
+    }
 
 
 def timed(fn, repeats: int, gap: float = 0.0) -> tuple[float, float]:
@@ -41,13 +75,49 @@ def timed(fn, repeats: int, gap: float = 0.0) -> tuple[float, float]:
     return float(np.median(samples) * 1e6), float(np.percentile(samples, 99) * 1e6)
 
 
-def main(argv=None) -> int:
+def print_cadence(cadence: dict, batch: int, calls: int) -> None:
+    """The per-runtime table of :func:`at_cadence`, with each p99 over TorchScript's."""
+    robots = f"{batch} robot{'s' * (batch > 1)}"
+    print(
+        f"\nforward pass ({robots}), one call per 100 ms (an agent's cadence at 10 Hz), "
+        f"{calls} calls per runtime taking turns\n"
+    )
+    print(
+        "| runtime | wall median [us] | wall p99 [us] | thread CPU median [us] | "
+        "thread CPU p99 [us] | p99 / TorchScript's (wall, CPU) |"
+    )
+    print("|---|---:|---:|---:|---:|---:|")
+    ref = cadence["torchscript"]
+    for name, c in cadence.items():
+        print(
+            f"| {name} | {c['wall_median']:.1f} | {c['wall_p99']:.1f} | "
+            f"{c['cpu_median']:.1f} | {c['cpu_p99']:.1f} | "
+            f"{c['wall_p99'] / ref['wall_p99']:.2f}, {c['cpu_p99'] / ref['cpu_p99']:.2f} |"
+        )
+
+
+def parse_args(argv) -> argparse.Namespace:
+    """The command line, checked."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--layout", default="small", choices=("small", "medium", "large"))
     parser.add_argument("--repeats", type=int, default=2000)
+    parser.add_argument("--batch", type=int, default=1, help="robots in one forward pass")
+    parser.add_argument("--runtimes", nargs="+", default=["torchscript", "onnx"])
+    parser.add_argument(
+        "--cadence-calls", type=int, default=400, help="calls per runtime at one per 100 ms"
+    )
+    parser.add_argument("--json", help="also write the forward-pass figures as JSON")
     args = parser.parse_args(argv)
-    if args.repeats < 1:
-        parser.error("--repeats must be at least 1")
+    if args.repeats < 1 or args.batch < 1 or args.cadence_calls < 1:
+        parser.error("--repeats, --batch and --cadence-calls must be at least 1")
+    bad = [r for r in args.runtimes if r not in ("torchscript", "onnx")]
+    if bad or "torchscript" not in args.runtimes:
+        parser.error("--runtimes: torchscript (the reference) and optionally onnx")
+    return args
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
 
@@ -67,7 +137,12 @@ def main(argv=None) -> int:
     world = Warehouse(world_cfg)
     world.reset([0])
     lay = world.obs_layout
-    policy = PolicyRuntime.from_loaded(resolve_policy("", lay, args.layout), lay)
+    policy_file = resolve_policy("", lay, args.layout)
+    runtimes = {
+        name: PolicyRuntime.from_loaded(policy_file, lay, runtime=name) for name in args.runtimes
+    }
+    assert all(r.runtime == name for name, r in runtimes.items()), "a runtime fell back"
+    policy = runtimes["torchscript"]
     obs = world.observe()
     msg = Observation()
     msg.agent_id, msg.episode, msg.step = 0, 0, 5
@@ -94,12 +169,17 @@ def main(argv=None) -> int:
 
     batch_obs = arrays()
     mask, vectors = inbox.freshest(0, time.monotonic(), 5.0)
-    robots, memory = np.zeros(1, np.int64), policy.initial_state(1)
+    B = min(args.batch, R)
+    robots, memory = np.arange(B, dtype=np.int64), policy.initial_state(B)
+    forward_obs = {k: np.repeat(v, B, axis=0) for k, v in batch_obs.items()}
+    forward_peers, forward_mask = np.repeat(vectors[None], B, 0), np.repeat(mask[None], B, 0)
 
-    def decide():
-        return policy.act_batch(batch_obs, robots, vectors[None], mask[None], memory)
+    def forward_of(runtime):
+        return lambda: runtime.act_batch(forward_obs, robots, forward_peers, forward_mask, memory)
 
+    decide = forward_of(policy)
     _, message, proto, _ = decide()
+    message, proto = message[:1], proto[:1]
 
     def latent():
         out = LatentMessage()
@@ -122,7 +202,11 @@ def main(argv=None) -> int:
         ("peers' messages from the inbox (freshest)",
          lambda: inbox.freshest(0, time.monotonic(), 5.0)),
         ("observation arrays out of the message", arrays),
-        ("TorchScript forward pass (act_batch, 1 robot), back to back", decide),
+        *[
+            (f"{name} forward pass (act_batch, {B} robot{'s' * (B > 1)}), back to back",
+             forward_of(runtime))
+            for name, runtime in runtimes.items()
+        ],
         ("build and sign the latent message", latent),
         ("build and sign the action", action),
         ("keep our own message in the inbox",
@@ -138,7 +222,10 @@ def main(argv=None) -> int:
             ("rclpy publish of the latent (no reader)", lambda: latent_pub.publish(out_latent)),
             ("rclpy publish of the action (no reader)", lambda: action_pub.publish(out_action)),
         ]
-        print(f"layout {args.layout}, {args.repeats} repeats each, one torch thread\n")
+        print(
+            f"layout {args.layout}, policy {policy_file.path.name}, {args.repeats} repeats each, "
+            "one thread per runtime\n"
+        )
         print("| piece | median [us] | p99 [us] |\n|---|---:|---:|")
         total = 0.0
         for name, fn in pieces:
@@ -146,12 +233,15 @@ def main(argv=None) -> int:
             if "before the clock" not in name:
                 total += median
             print(f"| {name} | {median:.1f} | {p99:.1f} |")
-        print(f"| **sum of the medians on the clock** | **{total:.1f}** | |")
-        cold_median, cold_p99 = timed(decide, max(20, args.repeats // 10), gap=0.1)
         print(
-            f"| TorchScript forward pass, one call per 100 ms (an agent's cadence at 10 Hz) | "
-            f"{cold_median:.1f} | {cold_p99:.1f} |"
+            f"| **sum of the medians on the clock** (every runtime's forward pass counted) | "
+            f"**{total:.1f}** | |"
         )
+        cadence = at_cadence({n: forward_of(r) for n, r in runtimes.items()}, args.cadence_calls)
+        print_cadence(cadence, B, args.cadence_calls)
+        if args.json:
+            record = {"layout": args.layout, "batch": B, "calls": args.cadence_calls}
+            Path(args.json).write_text(json.dumps({**record, "cadence": cadence}, indent=1))
     finally:
         node.destroy_node()
         rclpy.shutdown()
