@@ -358,10 +358,19 @@ class AgentHost(Node):
             loaded, layout, token=token, runtime=self.params["runtime"], warn=self._warn
         )
         self.get_logger().info(f"{self._names()}: {loaded.path} runs on {self.policy.runtime}")
+        self._restart_timers()
         self.obs_layout, self.num_robots, self.session = layout, robots, info["session"]
         self.waiting_timer.cancel()
         self.waiting_timer = self.create_timer(10.0, self._still_waiting)
         self._join()
+
+    def _restart_timers(self) -> None:
+        """Restart every timer after a callback that may have blocked for seconds (opening the
+        policy: importing torch, making its ONNX copy): rclpy 7.1.6's EventsExecutor fired the
+        periods such a callback missed in one burst and then never again (seen: no status after
+        going live, so a short run ended with each agent's status of 0 decisions)."""
+        for timer in self.timers:
+            timer.reset()
 
     def _layout_auth_problem(self, info: dict) -> str | None:
         if info.get("signed") and not self.signer.signed:

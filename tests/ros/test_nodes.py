@@ -67,13 +67,14 @@ def _launch(ros_env, tmp_path, policy, *extra, steps=30, record=True):
     return json.loads(out.read_text()), run.stdout
 
 
-def _in_process(policy, steps, token=False):
+def _in_process(policy, steps, token=False, runtime="auto"):
     from policies.runtime import PolicyRuntime, run_lockstep_episode
     from sim_world import Warehouse, WarehouseConfig
 
     config = WarehouseConfig(episode_steps=steps)
-    runtime = PolicyRuntime.load(policy, Warehouse(config).obs_layout, token=token)
-    return run_lockstep_episode(runtime, config, seed=4)
+    layout = Warehouse(config).obs_layout
+    twin = PolicyRuntime.load(policy, layout, token=token, runtime=runtime)
+    return run_lockstep_episode(twin, config, seed=4)
 
 
 KPI_KEYS = (
@@ -88,8 +89,9 @@ KPI_KEYS = (
 
 
 def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_policy):
-    ros, stdout = _launch(ros_env, tmp_path, untrained_policy)
-    ref = _in_process(untrained_policy, 30)
+    ros, stdout = _launch(ros_env, tmp_path, untrained_policy, "--runtime", "torchscript")
+    assert {a["runtime"] for a in ros["agent_status"].values()} == {"torchscript"}
+    ref = _in_process(untrained_policy, 30, runtime="torchscript")
     for key in KPI_KEYS:
         assert ros[key] == pytest.approx(ref[key], abs=1e-4), key
     assert ros["distance_m"] == pytest.approx(ref["distance_m"], rel=1e-5)
@@ -97,6 +99,39 @@ def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_pol
     assert "| /scalecomm/latent |" in stdout and "raw LaserScan" in stdout
     # The report holds each agent's status at the end, not the last one that happened to come.
     assert [a["decisions"] for a in ros["agent_status"].values()] == [30] * 3
+
+
+def test_lockstep_on_onnx_runtime_equals_both_twins_and_its_agents_import_no_torch(
+    ros_env, tmp_path, untrained_policy
+):
+    ros, _ = _launch(ros_env, tmp_path, untrained_policy, "--runtime", "onnx", record=False)
+    statuses = list(ros["agent_status"].values())
+    # Standalone agents (agent --id N), each its own process: on ONNX Runtime, torch never loaded.
+    assert [(a["runtime"], a["torch_imported"]) for a in statuses] == [("onnx", False)] * 3
+    assert all(a["forward_ms_p99"] is not None for a in statuses)
+    on_onnx = _in_process(untrained_policy, 30, runtime="onnx")
+    on_torchscript = _in_process(untrained_policy, 30, runtime="torchscript")
+    for key in KPI_KEYS:
+        assert ros[key] == pytest.approx(on_onnx[key], abs=1e-4), key
+        assert on_onnx[key] == pytest.approx(on_torchscript[key], abs=1e-4), key
+    assert ros["distance_m"] == pytest.approx(on_onnx["distance_m"], rel=1e-5)
+    assert on_onnx["distance_m"] == pytest.approx(on_torchscript["distance_m"], rel=1e-5)
+    assert ros["missed_actions"] == 0
+
+
+def test_an_unknown_runtime_is_one_error_line_and_exit_2(ros_env):
+    for extra in (["--runtime", "tensorrt"], ["--ros-args", "-p", "runtime:=tensorrt"]):
+        run = subprocess.run(
+            [*CLI, "agent", "--id", "0", *extra],
+            env=ros_env,
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        errors = [line for line in run.stderr.splitlines() if "error:" in line]
+        assert run.returncode == 2 and len(errors) == 1, run.stderr
+        assert "tensorrt" in errors[0] and "onnx" in errors[0]
 
 
 def test_token_mode_many_agents_per_process(ros_env, tmp_path, untrained_policy):
