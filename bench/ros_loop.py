@@ -1,6 +1,7 @@
 """Fleet scale of the ROS loop: lockstep steps/s, realtime missed actions, CPU, memory, latency.
 
     python bench/ros_loop.py [--sizes 3 8 16 32 64] [--hosts 1 2 4] [--steps 100]
+        [--runtimes torchscript onnx]
     python bench/ros_loop.py --sizes 32 --hosts 2 --soak 600       # the 10-minute soak
     python bench/ros_loop.py --sizes 32 64 --hosts 2 --dashboard   # with the dashboard open
 
@@ -18,9 +19,13 @@ robots went live, from their status reports, / (N x steps)); memory per robot (R
 processes near the end / N); decision latency from observation receipt to action publish inside
 the agents (median of the robots' medians, worst robot's p99) and the end-to-end round trip from
 the sim's observation publish to its receipt of the action (median, p99 over the sim's 10-second
-status windows); the sim's own costs per step (world, publishing). The policy is an untrained
-TorchScript export per layout (inference cost does not depend on training). The load average
-is printed with every row.
+status windows); the sim's own costs per step (world, publishing); the agents' batched forward
+pass alone (``act_batch``: median of the processes' medians, worst p99) and, per process, its RSS
+(the largest: a standalone agent's whole footprint when it hosts one robot). Every run is made
+once per runtime (``--runtimes``, :mod:`policies.inference`), one after the other in the same
+benchmark run, and the ONNX rows' forward p99 over TorchScript's is printed for each run. The
+policy is an untrained TorchScript export per layout (inference cost does not depend on
+training). The load average is printed with every row.
 
 ``--dashboard``: every run also starts the dashboard (``launch --dashboard``) and keeps its page
 open in a headless Chromium (bench/dashboard_view.py), so the sim sends its visualisation
@@ -32,6 +37,7 @@ RSS (``<soak-out>_page.json`` and ``.png``).
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import math
 import os
@@ -124,14 +130,17 @@ def _policy(layout: str, folder: Path) -> Path:
     return path
 
 
-def _launch(robots, per_process, mode, steps, folder, executor, real_time_factor=10.0):
+def _launch(
+    robots, per_process, mode, steps, folder, executor, runtime="auto", real_time_factor=10.0
+):
     unsigned = ["--unsigned"] if UNSIGNED else []
     layout = layout_for(robots, folder)
-    out = folder / f"{mode}_{robots}_{per_process}_{executor}.json"
+    out = folder / f"{mode}_{robots}_{per_process}_{executor}_{runtime}.json"
     cmd = [sys.executable, "-m", "scalecomm_ros.cli", "launch", "warehouse"]
     cmd += ["--agents", str(robots), "--layout", layout, "--mode", mode, "--steps", str(steps)]
     cmd += ["--policy", str(_policy(layout, folder)), "--agents-per-process", str(per_process)]
     cmd += ["--executor", executor, "--no-progress", "--json", str(out), "--overwrite", *unsigned]
+    cmd += ["--runtime", runtime]
     if DASHBOARD:
         cmd += ["--dashboard", "--dashboard-port", str(free_port())]
     if mode == "realtime":
@@ -152,9 +161,17 @@ def _is_dashboard(pid: int) -> bool:
 
 
 def run_once(
-    robots, per_process, mode, steps, folder, executor="events", soak_rss=None, soak_page=None
+    robots,
+    per_process,
+    mode,
+    steps,
+    folder,
+    executor="events",
+    soak_rss=None,
+    soak_page=None,
+    runtime="auto",
 ) -> dict:
-    cmd, out = _launch(robots, per_process, mode, steps, folder, executor)
+    cmd, out = _launch(robots, per_process, mode, steps, folder, executor, runtime)
     load = os.getloadavg()[0]
     proc = subprocess.Popen(
         cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
@@ -189,6 +206,7 @@ def run_once(
     report = json.loads(out.read_text()) if out.exists() else {}
     row = summarise(report, robots, per_process, mode, steps, rss)
     row.update(executor=executor, exit=proc.returncode, load_before=load, dashboard=DASHBOARD)
+    row.update(runtime=runtime, rss_mb_per_process_max=max(rss) if rss else None)
     if page is not None:
         from bench.dashboard_view import processes_with
 
@@ -233,6 +251,9 @@ def summarise(report: dict, robots, per_process, mode, steps, rss) -> dict:
     agents = report.get("agent_status", {})
     medians = sorted(a["latency_ms_median"] for a in agents.values() if a.get("latency_ms_median"))
     p99 = [a["latency_ms_p99"] for a in agents.values() if a.get("latency_ms_p99") is not None]
+    forward = sorted(a["forward_ms_median"] for a in agents.values() if a.get("forward_ms_median"))
+    forward99 = [a["forward_ms_p99"] for a in agents.values() if a.get("forward_ms_p99")]
+    ran_on = sorted({a.get("runtime", "") for a in agents.values()})
     trips = [s["round_trip_ms_median"] for s in sim if s.get("round_trip_ms_median")]
     trip99 = [s["round_trip_ms_p99"] for s in sim if s.get("round_trip_ms_p99")]
     sim_cpu = max((s.get("cpu_s_since_start", 0.0) for s in sim), default=0.0)
@@ -260,6 +281,10 @@ def summarise(report: dict, robots, per_process, mode, steps, rss) -> dict:
         "latency_ms_p99_worst": max(p99) if p99 else None,
         "round_trip_ms_median": sorted(trips)[len(trips) // 2] if trips else None,
         "round_trip_ms_p99": max(trip99) if trip99 else None,
+        "forward_ms_median": forward[len(forward) // 2] if forward else None,
+        "forward_ms_p99_worst": max(forward99) if forward99 else None,
+        "ran_on": ",".join(ran_on),
+        "torch_imported": any(a.get("torch_imported") for a in agents.values()),
     }
 
 
@@ -269,22 +294,28 @@ def _fmt(value, spec=".1f") -> str:
 
 def print_table(rows: list[dict]) -> None:
     print(
-        "\n| robots | processes | mode | steps/s | missed | CPU per robot-step [ms] | "
-        "sim world / publish per step [ms] | RSS per robot [MB] | decision latency median / "
-        "p99 [ms] | round trip median / p99 [ms] | load before |"
+        "\n| robots | processes | mode | runtime (torch imported) | steps/s | missed | "
+        "CPU per robot-step [ms] | sim world / publish per step [ms] | RSS per robot / largest "
+        "process [MB] | forward median / p99 [ms] | decision latency median / p99 [ms] | "
+        "round trip median / p99 [ms] | load before |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         missed = f"{r['missed_actions']} ({_fmt(r['missed_pct'], '.2f')} %)"
         mode = r["mode"] + (" + dashboard" if r.get("dashboard") else "")
+        torch_in = "torch" if r.get("torch_imported") else "no torch"
         print(
-            f"| {r['robots']} | {r['processes']} | {mode} | {_fmt(r['steps_per_s'])} | "
-            f"{missed} | {_fmt(r['cpu_ms_per_robot_step'], '.2f')} | "
+            f"| {r['robots']} | {r['processes']} | {mode} | {r.get('ran_on')} ({torch_in}) | "
+            f"{_fmt(r['steps_per_s'])} | {missed} | {_fmt(r['cpu_ms_per_robot_step'], '.2f')} | "
             f"{_fmt(r['sim_world_ms_per_step'])} / {_fmt(r['sim_publish_ms_per_step'])} | "
-            f"{_fmt(r['rss_mb_per_robot'], '.0f')} | {_fmt(r['latency_ms_median'], '.2f')} / "
-            f"{_fmt(r['latency_ms_p99_worst'], '.2f')} | {_fmt(r['round_trip_ms_median'], '.1f')}"
-            f" / {_fmt(r['round_trip_ms_p99'], '.1f')} | {r['load_before']:.2f} |"
+            f"{_fmt(r['rss_mb_per_robot'], '.0f')} / {_fmt(r.get('rss_mb_per_process_max'), '.0f')}"
+            f" | {_fmt(r.get('forward_ms_median'), '.2f')} / "
+            f"{_fmt(r.get('forward_ms_p99_worst'), '.2f')} | "
+            f"{_fmt(r['latency_ms_median'], '.2f')} / {_fmt(r['latency_ms_p99_worst'], '.2f')} | "
+            f"{_fmt(r['round_trip_ms_median'], '.1f')} / {_fmt(r['round_trip_ms_p99'], '.1f')} | "
+            f"{r['load_before']:.2f} |"
         )
+    print_forward_ratios(rows)
     viewed = [r for r in rows if r.get("dashboard")]
     if viewed:
         print("\n| robots | mode | dashboard CPU [% core] | browser CPU [% core] | frames drawn |")
@@ -296,6 +327,26 @@ def print_table(rows: list[dict]) -> None:
             )
 
 
+def print_forward_ratios(rows: list[dict]) -> None:
+    """Each ONNX run's forward p99 (and median) over the TorchScript run of the same fleet."""
+    key = ("robots", "processes", "mode")
+    script = {tuple(r[k] for k in key): r for r in rows if r.get("ran_on") == "torchscript"}
+    lines = []
+    for r in rows:
+        ref = script.get(tuple(r[k] for k in key))
+        if r.get("ran_on") != "onnx" or ref is None or not ref.get("forward_ms_p99_worst"):
+            continue
+        p99 = (r.get("forward_ms_p99_worst") or 0.0) / ref["forward_ms_p99_worst"]
+        median = (r.get("forward_ms_median") or 0.0) / (ref.get("forward_ms_median") or 1.0)
+        lines.append(
+            f"| {r['robots']} | {r['processes']} | {r['mode']} | {median:.2f} | {p99:.2f} |"
+        )
+    if lines:
+        print("\n| robots | processes | mode | forward median onnx / torchscript | p99 |")
+        print("|---|---|---|---|---|")
+        print("\n".join(lines))
+
+
 def soak(args, folder: Path) -> int:
     robots = args.sizes[0]
     per = math.ceil(robots / args.hosts[0])
@@ -303,7 +354,7 @@ def soak(args, folder: Path) -> int:
     rss: list[tuple[float, float]] = []
     page: list[dict] = []
     row = run_once(
-        robots, per, "realtime", steps, folder, args.executor, soak_rss=rss, soak_page=page
+        robots, per, "realtime", steps, folder, args.executor, rss, page, args.runtimes[0]
     )
     print(json.dumps(row), flush=True)
     print_table([row])
@@ -401,6 +452,13 @@ def main(argv=None) -> int:
     parser.add_argument("--hosts", type=int, nargs="+", default=[1, 2, 4])
     parser.add_argument("--modes", nargs="+", default=["lockstep", "realtime"])
     parser.add_argument("--executor", choices=("events", "single"), default="events")
+    parser.add_argument(
+        "--runtimes",
+        nargs="+",
+        choices=("torchscript", "onnx", "auto"),
+        default=["torchscript", "onnx"],
+        help="each run once per runtime (the soak: the first)",
+    )
     parser.add_argument("--soak", type=float, help="one realtime run of this many seconds")
     parser.add_argument(
         "--soak-out",
@@ -427,9 +485,11 @@ def main(argv=None) -> int:
                 {h for h in args.hosts if h <= robots} | ({robots} if robots <= 8 else set())
             )
             for count in processes:
-                for mode in args.modes:
+                for mode, runtime in itertools.product(args.modes, args.runtimes):
                     per = math.ceil(robots / count)
-                    row = run_once(robots, per, mode, args.steps, Path(tmp), args.executor)
+                    row = run_once(
+                        robots, per, mode, args.steps, Path(tmp), args.executor, runtime=runtime
+                    )
                     rows.append(row)
                     print(json.dumps(row), flush=True)
     print_table(rows)
