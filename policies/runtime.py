@@ -13,6 +13,7 @@ the two can be compared KPI for KPI.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -26,9 +27,10 @@ from policies.policy_file import (
     find_policy_file,
     read_policy_file,
 )
-from sim_world.config import WarehouseConfig
 from sim_world.obs_layout import ObservationLayout
-from sim_world.world import Warehouse
+
+if TYPE_CHECKING:
+    from sim_world.config import WarehouseConfig
 
 PolicyError = PolicyFileError
 
@@ -218,6 +220,8 @@ def run_lockstep_episode(
     gets ``(step, robot, action, symbol)`` of every decision (what a recording of the ROS run
     holds on ``/amr_<id>/action`` and ``/scalecomm/latent``).
     """
+    from sim_world.world import Warehouse  # the world (pymunk) only where it is played
+
     world = Warehouse(config)
     world.reset([seed])
     R, skip = world.num_robots, world.obs_layout.skip_action
