@@ -266,18 +266,21 @@ def convert(path: str | Path, out: str | Path | None = None) -> dict:
         return {"ok": False, "reason": str(err), "path": ""}
     digest = file_digest(policy.path)
     out = Path(out) if out is not None else onnx_cache_path(policy.path, digest)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=out.parent)
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=out.parent)
+    except OSError as err:
+        return {"ok": False, "reason": f"cannot write beside {out}: {err}", "path": ""}
     os.close(fd)
     try:
         try:
             export_onnx(policy, Path(tmp), digest)
             found = check_conversion(policy, OnnxForward(tmp))
+            if found.ok:
+                os.replace(tmp, out)  # atomic: agents starting together never read half a file
         except Exception as err:  # the exporter or ORT refusing the graph: say why, in a line
             text = str(err).strip().splitlines()
             found = ConversionCheck(False, f"{type(err).__name__}: {text[0] if text else ''}")
-        if found.ok:
-            os.replace(tmp, out)  # atomic: agents starting together never read half a file
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
