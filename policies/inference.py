@@ -41,7 +41,8 @@ RUNTIMES = ("torchscript", "onnx", "auto")
 """The runtime names an agent accepts (``--runtime``, the ``runtime`` parameter)."""
 AUTO_RUNTIME = "onnx"
 """What ``auto`` runs: ONNX Runtime's forward pass, called once per 100 ms as an agent calls
-it, had a p99 of 0.25-0.33x TorchScript's on both shipped sizes (BENCHMARKS.md)."""
+it, had a lower median and p99 than TorchScript's in every run, both shipped sizes (p99
+0.28-0.39x in thread CPU; BENCHMARKS.md "Inference runtimes")."""
 DEFAULT_RUNTIME = "auto"
 """The runtime of an agent and of the in-process twin when none is named."""
 
