@@ -117,31 +117,33 @@ class PolicyRuntime:
         ``runtime``: how its forward pass is executed (``warn`` gets the one line that says
         why the ONNX path fell back to TorchScript)."""
         check_layout(loaded, layout)
-        forward = open_forward(loaded, runtime, one_thread, warn)
-        runtime = cls(loaded, token, forward)
-        runtime.layout = layout
-        runtime.warm_up(layout)
-        return runtime
+        made = cls(loaded, token, open_forward(loaded, runtime, one_thread, warn))
+        made.layout = layout
+        made.warm_up(layout)
+        return made
 
     def initial_state(self, count: int | None = None) -> np.ndarray:
         """The memory of a robot that starts (a new episode, a (re)join): zeros (S,) or (n, S)."""
         shape = (self.state_dim,) if count is None else (count, self.state_dim)
         return np.zeros(shape, np.float32)
 
-    def warm_up(self, layout: ObservationLayout) -> None:
-        """One call on zeros, so the first real decision does not pay for loading kernels."""
-        peers = 1  # any count: the unoptimised graph does not specialise on shapes
-        self.act(
-            {
-                "self": np.zeros(layout.n_self, np.float32),
-                "tasks": np.zeros((layout.num_candidates, layout.n_task), np.float32),
-                "mask": np.zeros(layout.num_candidates, np.int8),
-                "scan": np.zeros(layout.scan_bins, np.float32),
-            },
-            0,
-            np.zeros((peers, self.message_dim), np.float32),
-            np.zeros(peers, bool),
-            self.initial_state(),
+    def warm_up(self, layout: ObservationLayout, peers: int = 1, batch: int = 1) -> None:
+        """One call on zeros of ``batch`` robots with ``peers`` peers, so the first real decision
+        does not pay for loading kernels (TorchScript) or for planning a new input shape (ONNX
+        Runtime: 5-9 ms once per shape, measured)."""
+        lay = layout
+        obs = {
+            "self": np.zeros((batch, lay.n_self), np.float32),
+            "tasks": np.zeros((batch, lay.num_candidates, lay.n_task), np.float32),
+            "mask": np.zeros((batch, lay.num_candidates), np.int8),
+            "scan": np.zeros((batch, lay.scan_bins), np.float32),
+        }
+        self.act_batch(
+            obs,
+            np.zeros(batch, np.int64),
+            np.zeros((batch, peers, self.message_dim), np.float32),
+            np.zeros((batch, peers), bool),
+            self.initial_state(batch),
         )
 
     def receive(self, latent: np.ndarray, symbol: int) -> np.ndarray:

@@ -357,6 +357,8 @@ class AgentHost(Node):
         self.policy = PolicyRuntime.from_loaded(
             loaded, layout, token=token, runtime=self.params["runtime"], warn=self._warn
         )
+        # The shapes of this fleet's decisions: all our robots, every other robot a peer.
+        self.policy.warm_up(layout, peers=max(robots - 1, 0), batch=len(self.robots))
         self.get_logger().info(f"{self._names()}: {loaded.path} runs on {self.policy.runtime}")
         self._restart_timers()
         self.obs_layout, self.num_robots, self.session = layout, robots, info["session"]
