@@ -14,6 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
+# ONNX Runtime keeps a telemetry session file (.ses) in the temp folder unless told not to; a
+# robot's agent leaves nothing behind (a launch's temp folder is checked empty by the tests).
+os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+
 ONNX_INPUTS = ("obs", "agent", "peer_messages", "peer_mask", "state")
 ONNX_OUTPUTS = ("logits", "message", "symbol", "new_state")
 SOURCE_KEY = "scalecomm_source_sha256"

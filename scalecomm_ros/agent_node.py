@@ -184,6 +184,8 @@ class AgentHost(Node):
         self.instance = os.urandom(8).hex()
         self.robots = {i: Robot(i) for i in ids}
         self.forward_times: deque = deque(maxlen=1000)  # seconds per batched forward pass
+        self.reload_pool = None  # the worker thread that opens a reloaded policy file
+        self.reloads: deque = deque()  # its pending openings (futures), oldest first
         # A named file is checked now (missing, corrupt); its layout once the sim is known.
         path = self.params["policy_path"]
         self.policy_file = read_policy_file(path) if path else None
@@ -287,6 +289,7 @@ class AgentHost(Node):
     def _flush(self) -> None:
         for robot in self.robots.values():
             robot.drops.flush()
+        self._finish_reload()
 
     def _drops_total(self) -> int:
         hosted = sum(r.drops.total for r in self.robots.values())
@@ -317,6 +320,8 @@ class AgentHost(Node):
     def destroy_node(self) -> None:
         if getattr(self, "gate", None) is not None:
             self.gate.destroy()
+        if getattr(self, "reload_pool", None) is not None:
+            self.reload_pool.shutdown(wait=False, cancel_futures=True)
         return super().destroy_node()
 
     def drop(self, robot: Robot | None, reason: str, detail: str = "") -> None:
@@ -639,21 +644,39 @@ class AgentHost(Node):
 
     @_guarded
     def on_reload(self, msg: String) -> None:
+        """Open the requested file in a worker thread (on the ONNX path its first opening makes
+        and checks the copy, seconds in a child process), so the robots go on deciding on the
+        old policy meanwhile; :meth:`_finish_reload` swaps it in once it is open."""
         path = self._reload_path(msg.data)
         if path is None:
             return
-        try:
-            new = PolicyRuntime.load(
+        if self.reload_pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.reload_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="reload")
+        self.reloads.append(
+            self.reload_pool.submit(
+                PolicyRuntime.load,
                 path,
                 self.obs_layout,
                 token=self.params["message_mode"] == "token",
                 runtime=self.params["runtime"],
                 warn=self._warn,
             )
-        except PolicyError as err:
-            self.get_logger().error(f"reload refused, keeping {self.policy.path}: {err}")
-            self.drop(None, "bad_reload", str(err))
-            return
+        )
+
+    def _finish_reload(self) -> None:
+        """Swap in every reload that has finished opening, in the order they were asked for."""
+        while self.reloads and self.reloads[0].done():
+            try:
+                new = self.reloads.popleft().result()
+            except Exception as err:  # PolicyError, or anything else: the old policy stays
+                self.get_logger().error(f"reload refused, keeping {self.policy.path}: {err}")
+                self.drop(None, "bad_reload", str(err))
+                continue
+            self._swap_policy(new)
+
+    def _swap_policy(self, new: PolicyRuntime) -> None:
         self.policy = new
         self.inbox.clear()
         for robot in self.robots.values():
