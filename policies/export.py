@@ -111,8 +111,7 @@ class ExportedPolicy(nn.Module):
                 if self.wire_code == 3:  # bits
                     symbol.index_copy_(0, rows, bits_to_symbol(sent))
                 elif self.wire_code != 0:  # unit, token: the nearest prototype
-                    codebook = net.method.codebook
-                    symbol.index_copy_(0, rows, torch.argmax(sent @ codebook.T, dim=-1))
+                    symbol.index_copy_(0, rows, net.method.nearest_prototype(sent))
         return logits, message, symbol, new_state
 
 

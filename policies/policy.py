@@ -104,8 +104,7 @@ class AgentNet(nn.Module):
     def transmit(self, u: Tensor, noise: Tensor | None, execute: bool) -> Tensor:
         sent = self.method.transmit(u, noise, execute)
         if self.token:
-            codebook = self.method.codebook
-            sent = codebook[torch.argmax(sent @ codebook.T, dim=-1)]
+            sent = self.method.codebook[self.method.nearest_prototype(sent)]
         return sent
 
     def read(self, sent: Tensor) -> Tensor:

@@ -151,6 +151,11 @@ class CommMethod(nn.Module):
     def read(self, sent: Tensor) -> Tensor:
         return sent
 
+    def nearest_prototype(self, sent: Tensor) -> Tensor:
+        """(B,) int64 row of the codebook nearest each message (B, d): a token wire's symbol,
+        and the prototype a token-trained policy's peers read in its place."""
+        return torch.argmax(sent @ self.codebook.T, dim=-1)
+
     def aux_loss(self, batch: AuxBatch) -> tuple[Tensor, dict[str, float]]:
         return batch.z.new_zeros(()), {}
 
