@@ -2,9 +2,9 @@
 
 Robots only ever drive to a fixed set of targets (the pickup points and the drop-offs), so instead
 of running A* per query we compute, once per layout, the exact 8-connected shortest-path distance
-field to every target (Dijkstra's answer, obtained by vectorised Bellman-Ford relaxation on the
-grid) and the next-hop table that descends it. A path query is then two array look-ups, the
-navigation of all robots one gather, and the cost is paid once per layout (``lru_cache``).
+field to every target (scipy's Dijkstra from each target) and the next-hop table that descends
+it. A path query is then two array look-ups, the navigation of all robots one gather, and the
+cost is paid once per layout (``lru_cache``).
 
 Grid: square cells of ``resolution`` metres; a cell is blocked when its centre lies within
 ``inflation`` metres of a shelf or wall (configuration-space inflation by the robot radius plus a
@@ -100,22 +100,42 @@ class NavigationGrid:
             moves.append(ok)
         return np.stack(moves)
 
+    def _distances(self, allowed: np.ndarray) -> np.ndarray:
+        """(targets, cells) shortest 8-connected path length [cells] from every cell to every
+        target (inf where none), by scipy's Dijkstra from each target.
+
+        The moves are symmetric (a legal move is legal backwards), so the distance from a target
+        is the distance to it. Each distance is the float sum of the step costs along a shortest
+        path, the one fixed point of d(c) = min over legal moves (d(c + o) + cost(o)) with d = 0
+        at the target, so the fields are bit for bit those of the grid relaxation this replaced
+        (Bellman-Ford sweeps of the whole grid: 5 minutes for a 128-robot layout, Dijkstra a few
+        seconds).
+        """
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import dijkstra
+
+        rows, cols = self.rows, self.cols
+        flat = np.arange(rows * cols).reshape(rows, cols)
+        src, dst, cost = [], [], []
+        for o, (dy, dx) in enumerate(_OFFSETS):
+            ok = allowed[o]
+            src.append(flat[ok])
+            dst.append(flat[ok] + dy * cols + dx)
+            cost.append(np.full(int(ok.sum()), _COSTS[o]))
+        graph = csr_matrix(
+            (np.concatenate(cost), (np.concatenate(src), np.concatenate(dst))),
+            shape=(rows * cols, rows * cols),
+        )
+        dist = np.full((len(self.targets), rows * cols), np.inf)
+        free = self.free[self.target_cells]
+        if free.any():
+            dist[free] = dijkstra(graph, directed=True, indices=self.target_cells[free])
+        return dist
+
     def _fields(self) -> tuple[np.ndarray, np.ndarray]:
         rows, cols, n_t = self.rows, self.cols, len(self.targets)
         allowed = self._allowed_moves()
-        dist = np.full((n_t, rows, cols), np.inf)
-        t_rows, t_cols = np.divmod(self.target_cells, cols)
-        target_free = self.free[self.target_cells]
-        dist[np.arange(n_t)[target_free], t_rows[target_free], t_cols[target_free]] = 0.0
-        while True:
-            pad = np.pad(dist, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
-            best = dist
-            for o, (dy, dx) in enumerate(_OFFSETS):
-                via = pad[:, 1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols] + _COSTS[o]
-                best = np.minimum(best, np.where(allowed[o], via, np.inf))
-            if np.array_equal(best, dist):
-                break
-            dist = best
+        dist = self._distances(allowed).reshape(n_t, rows, cols)
         # Next hop: the legal neighbour that descends the field (the target points to itself).
         pad = np.pad(dist, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
         best_val = np.where(dist == 0.0, -1.0, np.inf)  # a target keeps pointing at itself

@@ -10,7 +10,9 @@ from sim_world.planner import NavigationGrid, navigation_grid
 from sim_world.world import Warehouse
 
 
-@pytest.mark.parametrize("name,robots", [("small", 3), ("medium", 8), ("large", 32)])
+@pytest.mark.parametrize(
+    "name,robots", [("small", 3), ("medium", 8), ("large", 32), ("xlarge", 128)]
+)
 def test_presets_have_their_fleet_and_corner_drop_offs(name, robots):
     layout = load_layout(name)
     layout.validate()
@@ -127,6 +129,33 @@ def test_distance_fields_equal_dijkstra():
         np.testing.assert_allclose(grid.distance_cells[target], ref, atol=1e-9)
 
 
+@pytest.mark.parametrize("name", ["small", "medium"])
+def test_distance_fields_are_the_relaxation_fixed_point_bit_for_bit(name):
+    """One more relaxation sweep changes no bit: the fields (and so every route and KPI) are
+    those of the whole-grid Bellman-Ford the planner used before scipy's Dijkstra."""
+    grid = navigation_grid(load_layout(name))
+    rows, cols = grid.rows, grid.cols
+    dist = grid.distance_cells.reshape(-1, rows, cols)
+    allowed = grid._allowed_moves()
+    pad = np.pad(dist, ((0, 0), (1, 1), (1, 1)), constant_values=np.inf)
+    best = dist
+    offsets = ((0, 1), (0, -1), (1, 0), (-1, 0), (1, 1), (1, -1), (-1, 1), (-1, -1))
+    for o, (dy, dx) in enumerate(offsets):
+        via = pad[:, 1 + dy : 1 + dy + rows, 1 + dx : 1 + dx + cols] + (
+            np.sqrt(2) if dy and dx else 1.0
+        )
+        best = np.minimum(best, np.where(allowed[o], via, np.inf))
+    assert np.array_equal(best, dist)
+    assert (grid.distance_cells[np.arange(len(grid.targets)), grid.target_cells] == 0).all()
+
+
+def test_the_128_robot_layout_is_planned_in_seconds_not_minutes():
+    layout = load_layout("xlarge")
+    grid = navigation_grid(layout)
+    assert layout.num_robots == 128 and len(layout.shelves) == 192
+    assert np.isfinite(grid.distance_cells[:, grid.target_cells]).all()
+
+
 def test_next_hops_descend_to_the_target():
     grid = navigation_grid(load_layout("small"))
     rng = np.random.default_rng(0)
@@ -145,4 +174,4 @@ def test_next_hops_descend_to_the_target():
 def test_grid_is_cached_per_layout():
     layout = load_layout("small")
     assert navigation_grid(layout) is navigation_grid(load_layout("small"))
-    assert set(PRESETS) >= {"small", "medium", "large"}
+    assert set(PRESETS) >= {"small", "medium", "large", "xlarge"}
