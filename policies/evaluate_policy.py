@@ -254,25 +254,32 @@ def markdown(rows: list[dict], header: str = "") -> str:
 def per_world_deliveries(
     reference: dict[str, list[dict]], learned: dict[str, dict]
 ) -> dict[str, np.ndarray]:
-    """row -> deliveries over (training seed, world), reference rows repeated for every seed of
-    the learned rows, so that every pair of rows lines up world by world."""
-    seeds = max((len(v["seeds"]) for v in learned.values()), default=1)
-    out = {k: np.tile([e["deliveries"] for e in kp], seeds) for k, kp in reference.items()}
+    """row -> deliveries on each held-out world; a learned row's figure on a world is the mean
+    over its training seeds.
+
+    The worlds are the unit every row shares, so rows are paired world by world. A reference
+    row is one run per world: repeating it once per training seed (as this table did up to
+    2026-12-18) counted each world several times and narrowed the intervals by about the square
+    root of the seed count. Rows with different seed counts stay comparable this way.
+    """
+    out = {k: np.array([e["deliveries"] for e in kp], float) for k, kp in reference.items()}
     for key, entry in learned.items():
-        if len(entry["seeds"]) == seeds:
-            out[key] = np.concatenate([[e["deliveries"] for e in entry["seeds"][s]]
-                                       for s in sorted(entry["seeds"])])  # fmt: skip
+        per_seed = [[e["deliveries"] for e in entry["seeds"][s]] for s in sorted(entry["seeds"])]
+        if len({len(v) for v in per_seed}) == 1:
+            out[key] = np.mean(np.asarray(per_seed, float), axis=0)
     return out
 
 
 def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) -> str:
     """Every row minus SCALE-COMM, minus the best no-message row and minus the auction (the
-    decentralised rule a learned policy must beat: it talks too, in explicit bids), paired by
-    (seed, world), with 95 % confidence intervals; a row is above/below another only if the
-    interval excludes zero."""
+    decentralised rule a learned policy must beat: it talks too, in explicit bids), paired world
+    by world (:func:`per_world_deliveries`), with 95 % Student t intervals over the worlds; a row
+    is above/below another only if the interval excludes zero. The intervals are over worlds for
+    these trained policies: how much training seeds differ is the table's "seed sd" column."""
     values = per_world_deliveries(reference, learned)
     no_message = {k: v.mean() for k, v in values.items() if k in NO_MESSAGE_ROWS}
     best = max(no_message, key=no_message.get) if no_message else None
+    worlds = max((len(v) for v in values.values()), default=0)
 
     def versus(row, other):
         if other not in values or row == other:
@@ -284,7 +291,8 @@ def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) 
         return f"{mean:+.2f} ({low:+.2f} .. {high:+.2f}, {verdict}{share})"
 
     lines = [
-        f"Paired by (training seed, world); the best no-message row is **{best}**.",
+        f"Paired world by world ({worlds} held-out worlds; a learned row's figure on a world is "
+        f"the mean over its seeds); the best no-message row is **{best}**.",
         "",
         "| row | mean | minus scalecomm (95 % CI) | minus best no-message (95 % CI) "
         "| minus auction (95 % CI) |",

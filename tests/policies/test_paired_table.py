@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from policies.evaluate_policy import paired_markdown
+from sim_world.stats import paired_difference
 
 
 def _episodes(values):
@@ -40,3 +41,31 @@ def test_rows_are_paired_against_scalecomm_the_best_no_message_row_and_the_aucti
     assert "tied" in _row(text, "SCALE-COMM (the paper's recipe)")[4]
     assert _row(text, "decentralised auction (explicit bids)")[4] == "-"
     assert "below" in _row(text, "greedy (nearest task)")[4]
+
+
+def test_pairs_are_worlds_not_seed_copies_of_the_reference_rows():
+    """Three seeds of one row must not triple the reference rows' worlds: the interval of
+    auction minus greedy is that of its 20 worlds, and a one-seed row is still compared."""
+    rng = np.random.default_rng(0)
+    worlds = rng.normal(20.0, 3.0, 20)
+    auction, greedy = worlds + rng.normal(1.0, 1.0, 20), worlds
+    reference = {"auction": _episodes(auction), "greedy": _episodes(greedy)}
+    seeds = {f"seed{s}": _episodes(worlds + 0.5 + s * 0.1) for s in range(3)}
+    learned = {
+        "scalecomm": {"seeds": seeds},
+        "dial": {"seeds": {"seed0": _episodes(worlds + 2.0 + rng.normal(0, 0.5, 20))}},
+    }
+    text = paired_markdown(reference, learned)
+    assert "20 held-out worlds" in text
+    mean, low, high = paired_difference(greedy, auction)
+    assert _row(text, "greedy (nearest task)")[4].startswith(
+        f"{mean:+.2f} ({low:+.2f} .. {high:+.2f},"
+    )
+    # SCALE-COMM's figure on a world is its three seeds' mean: worlds + 0.6
+    assert _row(text, "SCALE-COMM (the paper's recipe)")[1] == f"{np.mean(worlds) + 0.6:.2f}"
+    mean, low, high = paired_difference(worlds + 0.6, auction)
+    assert _row(text, "SCALE-COMM (the paper's recipe)")[4].startswith(
+        f"{mean:+.2f} ({low:+.2f} .."
+    )
+    vs_scalecomm = _row(text, "DIAL: SCALE-COMM init, receivers' gradient into the messages")[2]
+    assert vs_scalecomm != "-" and "above" in vs_scalecomm
