@@ -5,9 +5,10 @@
     python bench/ros_loop.py --sizes 32 --hosts 2 --soak 600       # the 10-minute soak
     python bench/ros_loop.py --sizes 32 64 --hosts 2 --dashboard   # with the dashboard open
 
-For each fleet size (layouts: small 3, medium 8, large 32; 16 and 64 robots are grid layouts
-written to a temp file, ``GridLayoutSpec`` like the presets) and each number of agent processes
-(hosts of ``ceil(N / hosts)`` robots; for 3 and 8 robots also one process per robot) it runs
+For each fleet size (layouts: small 3, medium 8, large 32, xlarge 128; 16 and 64 robots are
+grid layouts written to a temp file, ``GridLayoutSpec`` like the presets) and each number of
+agent processes (hosts of ``ceil(N / hosts)`` robots; for 3 and 8 robots also one process per
+robot) it runs
 ``scalecomm launch warehouse`` without recording, twice:
 
 * lockstep: steps/s while stepping (the launcher's per-second KPI series, start-up excluded);
@@ -54,7 +55,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-PRESET_FOR = {3: "small", 8: "medium", 32: "large"}
+PRESET_FOR = {3: "small", 8: "medium", 32: "large", 128: "xlarge"}
 UNSIGNED = False  # --unsigned: the runs without a fleet key (what signing costs)
 DASHBOARD = False  # --dashboard: a dashboard and its page open in a browser beside every run
 GRID_FOR = {16: (6, 4), 64: (12, 6)}  # robots -> (block columns, block rows)

@@ -1,6 +1,6 @@
-"""Simulator speed: env-steps/s and agent-steps/s of the three presets, on one core.
+"""Simulator speed: env-steps/s and agent-steps/s of the presets, on one core.
 
-    python bench/sim_speed.py [--steps 300] [--json out.json]
+    python bench/sim_speed.py [--steps 300] [--layouts small medium large xlarge] [--json out.json]
 
 One env-step advances one world by one decision step (all its robots); worlds run batched as
 in training (``Warehouse(num_worlds=M)``) with the greedy policy choosing. Each preset runs twice
@@ -29,7 +29,7 @@ from sim_world.config import WarehouseConfig  # noqa: E402
 from sim_world.world import Warehouse  # noqa: E402
 from tests.sim_world.lidar_reference import reference_scan  # noqa: E402
 
-WORLDS = {"small": 32, "medium": 8, "large": 2}
+WORLDS = {"small": 32, "medium": 8, "large": 2, "xlarge": 1}
 GOALS = {"small": 5000, "large": 300}
 
 
@@ -102,12 +102,19 @@ def main(argv=None) -> int:
         default=10,
         help="steps with the (slow) per-ray reference LiDAR",
     )
+    parser.add_argument(
+        "--layouts",
+        nargs="+",
+        choices=sorted(WORLDS),
+        default=["small", "medium", "large"],
+        help="presets to measure (xlarge, 128 robots, takes minutes of reference LiDAR)",
+    )
     parser.add_argument("--json", help="also write the rows as JSON")
     args = parser.parse_args(argv)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core
     rows = []
-    for layout in ("small", "medium", "large"):
+    for layout in args.layouts:
         fast = measure(layout, args.steps, reference=False)
         slow = measure(layout, args.reference_steps, reference=True)
         fast["vs_reference"] = fast["env_steps_per_s"] / slow["env_steps_per_s"]
