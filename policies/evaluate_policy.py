@@ -259,8 +259,9 @@ def per_world_deliveries(
 
     The worlds are the unit every row shares, so rows are paired world by world. A reference
     row is one run per world: repeating it once per training seed (as this table did up to
-    2026-12-18) counted each world several times and narrowed the intervals by about the square
-    root of the seed count. Rows with different seed counts stay comparable this way.
+    2026-12-18) counted each world several times and narrowed the intervals against it by up to
+    the square root of the seed count. Rows with different seed counts stay comparable this way;
+    a learned row whose seeds were evaluated on different numbers of worlds is left out.
     """
     out = {k: np.array([e["deliveries"] for e in kp], float) for k, kp in reference.items()}
     for key, entry in learned.items():
