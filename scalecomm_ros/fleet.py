@@ -49,11 +49,13 @@ class Owner:
     seq: int = -1
     ready: set[int] = field(default_factory=set)
 
-    def alive(self, now: float, timeout: float) -> bool:
+    def alive(self, now: float, timeout: float, start_of=None) -> bool:
+        """Heard from within ``timeout`` and, on this host, its process still the one that
+        claimed (``start_of(pid)``: its start time; default :func:`process_start_ticks`)."""
         if now - self.heard_at > timeout:
             return False
         if self.host == HOSTNAME and self.pid:
-            return process_start_ticks(self.pid) == self.start
+            return (start_of or process_start_ticks)(self.pid) == self.start
         return True
 
 
@@ -96,8 +98,17 @@ class Ownership:
     def expire(self, now: float) -> bool:
         """Forget owners that are no longer alive; True when the table changed."""
         changed = False
+        starts: dict[int, int | None] = {}
+
+        def start_of(pid: int) -> int | None:
+            # One host owns many robots: read its /proc entry once per sweep, not once per robot
+            # (128 reads every 0.25 s were a tenth of the sim's time at 128 robots).
+            if pid not in starts:
+                starts[pid] = process_start_ticks(pid)
+            return starts[pid]
+
         for i, owner in enumerate(self.owners):
-            if owner is not None and not owner.alive(now, self.timeout_s):
+            if owner is not None and not owner.alive(now, self.timeout_s, start_of):
                 self.owners[i] = None
                 changed = True
         return changed

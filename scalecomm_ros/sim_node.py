@@ -314,8 +314,13 @@ class SimNode(Node):
         return super().destroy_node()
 
     def _all_live_acted(self) -> bool:
-        live = np.flatnonzero(self.live)
-        return len(live) > 0 and all(int(i) in self.pending for i in live)
+        # Called on every action: counting first rules out all but a step's last actions before
+        # the per-robot check (at 128 robots that check on every action was 128 x 128 look-ups
+        # a step).
+        live_count = int(np.count_nonzero(self.live))
+        if live_count == 0 or len(self.pending) < live_count:
+            return False
+        return all(int(i) in self.pending for i in np.flatnonzero(self.live))
 
     # ---------------------------------------------------------------- clocks
     def lockstep_tick(self) -> None:
