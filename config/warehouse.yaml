@@ -70,9 +70,10 @@
     expected_agents: -1
     # write the episode's trajectories to this PNG at its end (read-only)
     trajectory_png: ""
-    # before step 0, also wait until this many readers of sim/kpi are matched (the launcher's
-    # progress display and the recorder), so that none misses the final KPIs (read-only, 0..1000)
-    kpi_readers: 0
+    # before step 0, also wait until these nodes (comma-separated names, e.g. the launcher's
+    # progress display and the recorder) follow sim/kpi and sim/status and every reader of both is
+    # matched, so that none misses the final KPIs and status (read-only)
+    report_readers: ""
     # also wait until a recorder follows every agent's action and the latent topic before step 0
     # (read-only)
     wait_for_recorder: false

@@ -266,7 +266,9 @@ def _sim_parameters(args, trajectory: str) -> list[str]:
         "real_time_factor": args.real_time_factor,
         "trajectory_png": trajectory,
         "wait_for_recorder": bool(args.record),
-        "kpi_readers": 2 if args.record else 1,  # our progress display (and the recorder)
+        # Our progress display (and the recorder) by name: a count would let any other reader
+        # of sim/kpi (a dashboard, a foreign node) stand in for one that is not there yet.
+        "report_readers": "launcher,scalecomm_recorder" if args.record else "launcher",
     }
     ros = []
     for key, value in params.items():

@@ -94,12 +94,11 @@ SIM_PARAMETERS: dict[str, Param] = {
         -1, "agents to wait for before step 0 (-1 = every robot, 0 = none)", -1, 65535
     ),
     "trajectory_png": Param("", "write the episode's trajectories to this PNG at its end"),
-    "kpi_readers": Param(
-        0,
-        "before step 0, also wait until this many readers of sim/kpi are matched (the "
-        "launcher's progress display and the recorder), so that none misses the final KPIs",
-        0,
-        1000,
+    "report_readers": Param(
+        "",
+        "before step 0, also wait until these nodes (comma-separated names, e.g. the "
+        "launcher's progress display and the recorder) follow sim/kpi and sim/status and every "
+        "reader of both is matched, so that none misses the final KPIs and status",
     ),
     "wait_for_recorder": Param(
         False,

@@ -373,6 +373,19 @@ class SimNode(Node):
         live = {i for i, o in enumerate(owners) if o and o.instance == instance and i in o.ready}
         return {**claim, "ready": [i for i in claim["ready"] if i in live]}
 
+    def _report_readers_linked(self) -> bool:
+        """Every node named in ``report_readers`` follows sim/kpi and sim/status, and our writers
+        of both are matched to every reader the graph shows: the run's last KPI and status go
+        to matched readers only (a reader matched after the sim is gone gets neither)."""
+        wanted = {name.strip() for name in self.params["report_readers"].split(",")} - {""}
+        for pub in (self.kpi_pub, self.status_pub):
+            readers = self.get_subscriptions_info_by_topic(pub.topic_name)
+            if not wanted <= {info.node_name for info in readers}:
+                return False
+            if pub.get_subscription_count() < len(readers):
+                return False
+        return True
+
     def _observations_linked(self) -> bool:
         """Our observation writer of every live agent is matched to every reader in the graph:
         step 0 sent before that would be lost to it."""
@@ -391,18 +404,21 @@ class SimNode(Node):
             self.advance()
 
     def wait_for_agents(self) -> None:
-        """Step 0 goes out once the expected agents (and recorder) are there, or on timeout."""
-        ready = (
+        """Step 0 goes out once the expected agents (and recorder, and report readers) are
+        there, or on timeout."""
+        agents_ready = (
             self.live.sum() >= self.expected
             and self._observations_linked()
             and self._latents_linked()
-            and self._recorder_ready()
-            and self.kpi_pub.get_subscription_count() >= self.params["kpi_readers"]
         )
+        recorder_ready = self._recorder_ready()
+        readers_ready = self._report_readers_linked()
         now = time.monotonic()
         waited = now - self._startup_began
-        if ready or waited > self.params["startup_timeout"]:
-            if not ready:
+        if (agents_ready and recorder_ready and readers_ready) or (
+            waited > self.params["startup_timeout"]
+        ):
+            if not (agents_ready and recorder_ready and readers_ready):
                 self.get_logger().warning(
                     f"starting with {int(self.live.sum())} of {self.expected} agents after "
                     f"{self.params['startup_timeout']:g} s (startup_timeout)"
@@ -410,13 +426,19 @@ class SimNode(Node):
             self._start_episode()
         elif now - self._told_waiting > 5.0:
             self._told_waiting = now
-            missing = [i for i in range(self.num_robots) if not self.live[i]][:8]
-            self.get_logger().info(
-                f"waiting for agents: {int(self.live.sum())} of {self.expected} live "
-                f"(none yet for amr_{missing}; start them with 'scalecomm agent --id N' or "
-                f"'scalecomm agents --ids 0-{self.num_robots - 1}'), "
-                f"{self.params['startup_timeout'] - waited:.0f} s left"
-            )
+            left = f"{self.params['startup_timeout'] - waited:.0f} s left"
+            if not agents_ready:
+                missing = [i for i in range(self.num_robots) if not self.live[i]][:8]
+                self.get_logger().info(
+                    f"waiting for agents: {int(self.live.sum())} of {self.expected} live "
+                    f"(none yet for amr_{missing}; start them with 'scalecomm agent --id N' or "
+                    f"'scalecomm agents --ids 0-{self.num_robots - 1}'), {left}"
+                )
+            elif not recorder_ready:
+                self.get_logger().info(f"waiting for the recorder to follow the fleet, {left}")
+            else:
+                names = self.params["report_readers"]
+                self.get_logger().info(f"waiting for report readers ({names}), {left}")
 
     # ---------------------------------------------------------------- stepping
     def _start_episode(self) -> None:

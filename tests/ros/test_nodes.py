@@ -63,8 +63,18 @@ def _launch(ros_env, tmp_path, policy, *extra, steps=30, record=True):
         text=True,
         timeout=240,
     )
-    assert run.returncode == 0, run.stdout + run.stderr
+    assert run.returncode == 0, run.stdout + run.stderr + _log_tails(tmp_path)
     return json.loads(out.read_text()), run.stdout
+
+
+def _log_tails(log_dir: Path, lines: int = 8) -> str:
+    """The last lines of every node's log in ``log_dir``: what a failed launch's own output
+    does not say (a CI machine's logs are gone once the run is over)."""
+    tails = []
+    for log in sorted(log_dir.glob("*.log")):
+        tail = log.read_text(errors="replace").splitlines()[-lines:]
+        tails.append(f"--- {log.name}\n" + "\n".join(line[:300] for line in tail))
+    return "\n" + "\n".join(tails)
 
 
 def _in_process(policy, steps, token=False, runtime="auto"):
@@ -339,6 +349,50 @@ def test_second_node_with_the_same_id_refuses_to_start(procs, ros_env, untrained
     errors = [ln for ln in second.stderr.splitlines() if ln.startswith("error:")]
     assert len(errors) == 1 and "amr_1 is taken" in errors[0], second.stderr
     assert "Traceback" not in second.stderr and "FATAL" not in second.stderr
+
+
+_REPORT_READER = """
+import sys, rclpy
+from scalecomm_msgs.msg import Kpi
+from std_msgs.msg import String
+from scalecomm_ros.common import LATCHED
+rclpy.init(); node = rclpy.create_node(sys.argv[1])
+node.create_subscription(Kpi, "/sim/kpi", lambda m: print("kpi", m.step, flush=True), LATCHED)
+node.create_subscription(String, "/sim/status", lambda m: None, LATCHED)
+print("ready", flush=True)
+rclpy.spin(node)
+"""
+
+
+def test_the_sim_waits_for_its_report_readers_by_name_not_by_count(procs, ros_env):
+    """Step 0 waits for the node named in ``report_readers`` (the launcher): another reader of
+    sim/kpi (here a node that follows the KPIs as a dashboard or the test flooder does) must not
+    stand in for it, or the launcher may join after the run's last KPI and report none."""
+    sim = procs(
+        *CLI,
+        "sim",
+        "--ros-args",
+        *("-p", "expected_agents:=0", "-p", "report_readers:=launcher"),
+        *("-p", "mode:=realtime", "-p", "real_time_factor:=20.0"),
+    )
+    other = procs(PYTHON, "-c", _REPORT_READER, "follower")
+    other.wait_for_line(lambda line: line == "ready\n", 60)
+    # Two of the sim's 5-s waiting messages after the follower was up: with a count of readers
+    # instead of names the sim would have started on the follower by then.
+    for _ in range(2):
+        sim_waiting = len([ln for ln in sim.stderr if "waiting for report readers" in ln])
+        poll_until(
+            lambda n=sim_waiting: len(
+                [ln for ln in sim.stderr if "waiting for report readers (launcher)" in ln]
+            )
+            > n,
+            60,
+            "the sim waiting for the launcher",
+        )
+    assert not [ln for ln in other.stdout if ln.startswith("kpi")], other.output()
+    launcher = procs(PYTHON, "-c", _REPORT_READER, "launcher")
+    launcher.wait_for_line(lambda line: line.startswith("kpi"), 60)  # the run began
+    other.wait_for_line(lambda line: line.startswith("kpi"), 30)
 
 
 def test_launcher_tears_everything_down_on_ctrl_c(ros_env, tmp_path, untrained_policy):
