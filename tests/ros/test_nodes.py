@@ -382,10 +382,9 @@ def test_the_sim_waits_for_its_report_readers_by_name_not_by_count(procs, ros_en
     for _ in range(2):
         sim_waiting = len([ln for ln in sim.stderr if "waiting for report readers" in ln])
         poll_until(
-            lambda n=sim_waiting: len(
-                [ln for ln in sim.stderr if "waiting for report readers (launcher)" in ln]
-            )
-            > n,
+            lambda n=sim_waiting: (
+                len([ln for ln in sim.stderr if "waiting for report readers (launcher)" in ln]) > n
+            ),
             60,
             "the sim waiting for the launcher",
         )
