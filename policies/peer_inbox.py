@@ -24,6 +24,20 @@ Key = tuple[int, int]
 """(episode, step)"""
 
 
+class _StepMessages:
+    """Every sender's message of one (episode, step), as arrays: what a lockstep robot checks
+    and reads on each arrival costs a few array operations, not a Python loop over the fleet
+    (at 128 robots a host checked 128 x 128 senders per step; BENCHMARKS.md "128 robots")."""
+
+    def __init__(self, num_robots: int, message_dim: int):
+        self.known = np.zeros(num_robots, dtype=bool)
+        """The sender's message arrived or is known lost."""
+        self.arrived = np.zeros(num_robots, dtype=bool)
+        """The sender's message arrived (a lost one is known but not arrived)."""
+        self.vectors = np.zeros((num_robots, message_dim), dtype=np.float32)
+        """Each arrived message; zeros elsewhere."""
+
+
 class PeerInbox:
     """Messages of ``num_robots`` senders; see the module docstring."""
 
@@ -31,14 +45,25 @@ class PeerInbox:
         self.num_robots = num_robots
         self.message_dim = message_dim
         self.keep_steps = keep_steps
-        self.messages: list[dict[Key, np.ndarray]] = [{} for _ in range(num_robots)]
+        self.messages: list[dict[Key, np.ndarray | None]] = [{} for _ in range(num_robots)]
+        """Per sender: its kept messages by (episode, step); None for one known lost."""
+        self.steps: dict[Key, _StepMessages] = {}
+        """The same messages by (episode, step), every sender's in one set of arrays."""
         self.heard_at = np.full(num_robots, -np.inf)
         """Receive time of each sender's last message (any clock, as long as it is one)."""
+        self._peers: dict[int, np.ndarray] = {}
 
     def clear(self) -> None:
         """Forget every message (a new episode, or a new policy whose messages mean otherwise)."""
         for history in self.messages:
             history.clear()
+        self.steps.clear()
+
+    def _step(self, key: Key) -> _StepMessages:
+        step = self.steps.get(key)
+        if step is None:
+            step = self.steps[key] = _StepMessages(self.num_robots, self.message_dim)
+        return step
 
     def add(
         self, sender: int, episode: int, step: int, vector: np.ndarray, heard_at: float
@@ -47,39 +72,63 @@ class PeerInbox:
         ``keep_steps`` steps before it."""
         history = self.messages[sender]
         history[(episode, step)] = vector
+        messages = self._step((episode, step))
+        messages.known[sender] = messages.arrived[sender] = True
+        messages.vectors[sender] = vector
         oldest = (episode, step - self.keep_steps)
         for key in [k for k in history if k < oldest]:
             del history[key]
+            self._forget(sender, key)
         self.heard_at[sender] = heard_at
+
+    def _forget(self, sender: int, key: Key) -> None:
+        messages = self.steps[key]
+        messages.known[sender] = messages.arrived[sender] = False
+        messages.vectors[sender] = 0.0
+        if not messages.known.any():
+            del self.steps[key]
 
     def mark_lost(self, sender: int, episode: int, step: int) -> None:
         """Record that ``sender``'s message of (episode, step) is known to be lost (fault
         injection): lockstep does not wait for it, and nothing is attended for it."""
-        self.messages[sender].setdefault((episode, step), None)
+        if (episode, step) not in self.messages[sender]:
+            self.messages[sender][(episode, step)] = None
+            self._step((episode, step)).known[sender] = True
 
     def has(self, sender: int, episode: int, step: int) -> bool:
         return self.messages[sender].get((episode, step)) is not None
 
     def known(self, receiver: int, episode: int, step: int) -> np.ndarray:
         """(P,) bool: the peer's message of (episode, step) arrived or is known lost."""
-        return np.array(
-            [(episode, step) in self.messages[j] for j in self.peers_of(receiver)], dtype=bool
-        )
+        messages = self.steps.get((episode, step))
+        if messages is None:
+            return np.zeros(self.num_robots - 1, dtype=bool)
+        return messages.known[self.peers_of(receiver)]
+
+    def silent(self, episode: int, step: int, alive: np.ndarray) -> np.ndarray:
+        """(R,) bool: senders that are ``alive`` and whose message of (episode, step) neither
+        arrived nor is known lost. One array for every receiver of the step: a receiver waits
+        while any sender but itself is silent."""
+        messages = self.steps.get((episode, step))
+        return alive.copy() if messages is None else alive & ~messages.known
 
     def peers_of(self, receiver: int) -> np.ndarray:
-        """The receiver's peers in id order."""
-        return np.array([j for j in range(self.num_robots) if j != receiver], dtype=np.int64)
+        """The receiver's peers in id order (a shared, read-only array)."""
+        peers = self._peers.get(receiver)
+        if peers is None:
+            peers = np.delete(np.arange(self.num_robots, dtype=np.int64), receiver)
+            peers.setflags(write=False)
+            self._peers[receiver] = peers
+        return peers
 
     def at_step(self, receiver: int, episode: int, step: int) -> tuple[np.ndarray, np.ndarray]:
         """(mask (P,), vectors (P, d_m)) of the peers' messages of exactly (episode, step)."""
+        messages = self.steps.get((episode, step))
+        if messages is None:
+            peers = self.num_robots - 1
+            return np.zeros(peers, dtype=bool), np.zeros((peers, self.message_dim), np.float32)
         peers = self.peers_of(receiver)
-        mask = np.zeros(len(peers), dtype=bool)
-        vectors = np.zeros((len(peers), self.message_dim), dtype=np.float32)
-        for p, j in enumerate(peers):
-            vec = self.messages[j].get((episode, step))
-            if vec is not None:
-                mask[p], vectors[p] = True, vec
-        return mask, vectors
+        return messages.arrived[peers], messages.vectors[peers]
 
     def freshest(self, receiver: int, now: float, timeout: float) -> tuple[np.ndarray, np.ndarray]:
         """(mask, vectors) of each peer's newest message, if heard less than ``timeout`` ago."""
@@ -116,6 +165,7 @@ def lockstep_messages(
     alive: np.ndarray,
     waited_s: float,
     peer_wait_s: float,
+    silent: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, bool] | None:
     """What a lockstep robot acts on at ``step``: (mask, vectors, gave_up) or None to wait.
 
@@ -123,14 +173,14 @@ def lockstep_messages(
     run: the sim applied its previous action) has not spoken yet and is not known lost, up to
     ``peer_wait_s`` after the observation came (``waited_s``); then it acts without the missing
     ones and says so (``gave_up``: the run is no longer deterministic).
-    Step 0 never waits: nobody has spoken yet this episode.
+    Step 0 never waits: nobody has spoken yet this episode. ``silent``: the step's
+    :meth:`PeerInbox.silent`, when the caller has it for many receivers of the same step.
     """
-    mask, vectors = inbox.at_step(receiver, episode, step - 1)
     if step == 0:
-        return mask, vectors, False
-    missing = alive[inbox.peers_of(receiver)] & ~inbox.known(receiver, episode, step - 1)
-    if not missing.any():
-        return mask, vectors, False
-    if waited_s > peer_wait_s:
-        return mask, vectors, True
-    return None
+        return *inbox.at_step(receiver, episode, step - 1), False
+    if silent is None:
+        silent = inbox.silent(episode, step - 1, alive)
+    missing = np.count_nonzero(silent) - int(silent[receiver]) > 0
+    if missing and waited_s <= peer_wait_s:
+        return None
+    return *inbox.at_step(receiver, episode, step - 1), missing

@@ -115,6 +115,8 @@ class Robot:
         self.ready = False  # action link matched (or discovery_timeout): may decide
         self.pending: Observation | None = None
         self.pending_since = 0.0
+        self.pending_acted = np.zeros(0, dtype=bool)
+        """The sim's ``acted`` flags of ``pending``, as an array (set with it)."""
         self.last: tuple[int, int] = (-1, -1)  # (episode, step) of the last decision
         self.last_obs: tuple[int, int] = (-1, -1)
         self.decisions = 0
@@ -629,6 +631,11 @@ class AgentHost(Node):
         robot.last_obs = (int(msg.episode), int(msg.step))
         robot.pending = msg
         robot.pending_since = time.monotonic()
+        # Which robots' previous actions the sim applied (the peers lockstep waits for), once
+        # per observation rather than on every look at the inbox while it waits.
+        acted = np.zeros(self.num_robots, dtype=bool)
+        acted[: len(msg.acted)] = np.asarray(msg.acted, dtype=bool)[: self.num_robots]
+        robot.pending_acted = acted
         self.try_act()
 
     def _observation_problem(self, robot: Robot, msg: Observation):
@@ -716,8 +723,13 @@ class AgentHost(Node):
             self._accept_latent(heapq.heappop(self.delayed)[2])
         self.try_act()
 
-    def peers_ready(self, robot: Robot, msg: Observation) -> tuple[np.ndarray, np.ndarray] | None:
-        """(mask, vectors) of the peers' messages ``robot`` uses for ``msg``; None to wait."""
+    def peers_ready(
+        self, robot: Robot, msg: Observation, silent_of: dict | None = None
+    ) -> tuple[np.ndarray, np.ndarray] | None:
+        """(mask, vectors) of the peers' messages ``robot`` uses for ``msg``; None to wait.
+        ``silent_of``: the lockstep steps' :meth:`PeerInbox.silent` arrays already computed
+        in this round, by (episode, step, the sim's acted flags), shared by every robot of ours
+        at that step (one array operation per step and arrival, not one per robot)."""
         now = time.monotonic()
         if not self.policy.sends:  # a policy that sends nothing reads nothing: no peer to wait for
             return self.inbox.at_step(robot.id, -1, -1)
@@ -729,11 +741,15 @@ class AgentHost(Node):
             # us): the peers' messages of it went out before we listened. Use what we have.
             mask, vectors = self.inbox.at_step(robot.id, episode, step - 1)
             return mask, vectors
-        acted = np.zeros(self.num_robots, dtype=bool)
-        acted[: len(msg.acted)] = np.asarray(msg.acted, dtype=bool)[: self.num_robots]
+        acted = robot.pending_acted
+        silent_of = {} if silent_of is None else silent_of
+        key = (episode, step, acted.tobytes())
+        silent = silent_of.get(key)
+        if silent is None:
+            silent = silent_of[key] = self.inbox.silent(episode, step - 1, acted)
         waited = now - robot.pending_since
         ready = lockstep_messages(
-            self.inbox, robot.id, episode, step, acted, waited, self.params["peer_wait"]
+            self.inbox, robot.id, episode, step, acted, waited, self.params["peer_wait"], silent
         )
         if ready is None:
             return None
@@ -741,9 +757,9 @@ class AgentHost(Node):
         if gave_up:
             robot.peer_wait_expired += 1
             peers = self.inbox.peers_of(robot.id)
-            silent = peers[~mask & acted[peers]].tolist()
+            unheard = peers[~mask & acted[peers]].tolist()
             self.get_logger().warning(
-                f"amr_{robot.id} step {step}: no step-{step - 1} message from amr_{silent} "
+                f"amr_{robot.id} step {step}: no step-{step - 1} message from amr_{unheard} "
                 f"after {self.params['peer_wait']} s; acting without it (this run is no longer "
                 "deterministic)"
             )
@@ -761,9 +777,9 @@ class AgentHost(Node):
             first = min(r.pending_since for r in waiting)
             if time.monotonic() - first < self.params["batch_window"]:
                 return  # the poll timer comes back
-        batch = []
+        batch, silent_of = [], {}
         for robot in waiting:
-            ready = self.peers_ready(robot, robot.pending)
+            ready = self.peers_ready(robot, robot.pending, silent_of)
             if ready is not None:
                 batch.append((robot, robot.pending, *ready))
         if batch:

@@ -4,6 +4,8 @@ masks peers silent for longer than a timeout, and a missing peer is masked, neve
 from __future__ import annotations
 
 import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from policies.peer_inbox import PeerInbox, lockstep_messages, step_problem
 
@@ -72,3 +74,87 @@ def test_step_problem_orders_episodes_before_steps():
     assert step_problem((0, 4), (0, 5), window=1) is None
     assert step_problem((0, 299), (1, 0), window=1) == "stale_step"
     assert step_problem((1, 0), (0, 299), window=10) == "future_step"
+
+
+class _ReferenceInbox:
+    """The inbox as it was written first: a dict per sender, read with a loop over the peers
+    (what the array form replaced for speed). The test below holds the two to the same answers."""
+
+    def __init__(self, num_robots: int, keep_steps: int = 2):
+        self.num_robots, self.keep_steps = num_robots, keep_steps
+        self.messages = [{} for _ in range(num_robots)]
+
+    def add(self, sender, episode, step, vector):
+        history = self.messages[sender]
+        history[(episode, step)] = vector
+        for key in [k for k in history if k < (episode, step - self.keep_steps)]:
+            del history[key]
+
+    def mark_lost(self, sender, episode, step):
+        self.messages[sender].setdefault((episode, step), None)
+
+    def peers(self, receiver):
+        return [j for j in range(self.num_robots) if j != receiver]
+
+    def at_step(self, receiver, episode, step):
+        vectors = [self.messages[j].get((episode, step)) for j in self.peers(receiver)]
+        mask = [v is not None for v in vectors]
+        return mask, [v if v is not None else vec(0.0) for v in vectors]
+
+    def lockstep(self, receiver, episode, step, alive, waited, wait):
+        mask, vectors = self.at_step(receiver, episode, step - 1)
+        if step == 0:
+            return mask, vectors, False
+        known = [(episode, step - 1) in self.messages[j] for j in self.peers(receiver)]
+        missing = any(alive[j] and not k for j, k in zip(self.peers(receiver), known, strict=True))
+        if not missing:
+            return mask, vectors, False
+        return (mask, vectors, True) if waited > wait else None
+
+
+OPS = st.lists(
+    st.tuples(
+        st.sampled_from(["add", "add", "add", "lost", "clear"]),
+        st.integers(0, 3),  # sender
+        st.integers(0, 1),  # episode
+        st.integers(0, 6),  # step
+    ),
+    max_size=40,
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(ops=OPS, alive=st.lists(st.booleans(), min_size=4, max_size=4), waited=st.floats(0, 2))
+def test_the_array_inbox_answers_as_the_per_sender_one(ops, alive, waited):
+    """Every read (exact step, known, lockstep wait or give-up) after any sequence of arrivals,
+    losses, prunes and clears, for every receiver and step, equals the per-sender dicts'."""
+    inbox, reference = PeerInbox(4, DIM), _ReferenceInbox(4)
+    alive = np.array(alive)
+    for n, (op, sender, episode, step) in enumerate(ops):
+        if op == "add":
+            inbox.add(sender, episode, step, vec(n + 1), heard_at=float(n))
+            reference.add(sender, episode, step, vec(n + 1))
+        elif op == "lost":
+            inbox.mark_lost(sender, episode, step)
+            reference.mark_lost(sender, episode, step)
+        else:
+            inbox.clear()
+            reference.messages = [{} for _ in range(4)]
+    for receiver in range(4):
+        for episode in range(2):
+            silent = inbox.silent(episode, 2, alive)
+            for step in range(8):
+                mask, vectors = inbox.at_step(receiver, episode, step)
+                want_mask, want_vectors = reference.at_step(receiver, episode, step)
+                assert mask.tolist() == want_mask
+                np.testing.assert_array_equal(vectors, want_vectors)
+                got = lockstep_messages(inbox, receiver, episode, step, alive, waited, 1.0)
+                want = reference.lockstep(receiver, episode, step, alive, waited, 1.0)
+                assert (got is None) == (want is None)
+                if got is not None:
+                    assert got[0].tolist() == want[0] and got[2] == want[2]
+                    np.testing.assert_array_equal(got[1], want[1])
+            # A caller's shared silent array gives each receiver the same answer.
+            shared = lockstep_messages(inbox, receiver, episode, 3, alive, 0.0, 1.0, silent)
+            alone = lockstep_messages(inbox, receiver, episode, 3, alive, 0.0, 1.0)
+            assert (shared is None) == (alone is None)
