@@ -51,6 +51,10 @@ class PeerInbox:
         """The same messages by (episode, step), every sender's in one set of arrays."""
         self.heard_at = np.full(num_robots, -np.inf)
         """Receive time of each sender's last message (any clock, as long as it is one)."""
+        self.newest = np.zeros((num_robots, message_dim), dtype=np.float32)
+        """Each sender's message of its highest (episode, step) so far, what realtime reads."""
+        self.has_newest = np.zeros(num_robots, dtype=bool)
+        self._newest_key: list[Key | None] = [None] * num_robots
         self._peers: dict[int, np.ndarray] = {}
 
     def clear(self) -> None:
@@ -58,6 +62,9 @@ class PeerInbox:
         for history in self.messages:
             history.clear()
         self.steps.clear()
+        self.newest[:] = 0.0
+        self.has_newest[:] = False
+        self._newest_key = [None] * self.num_robots
 
     def _step(self, key: Key) -> _StepMessages:
         step = self.steps.get(key)
@@ -75,6 +82,12 @@ class PeerInbox:
         messages = self._step((episode, step))
         messages.known[sender] = messages.arrived[sender] = True
         messages.vectors[sender] = vector
+        newest = self._newest_key[sender]
+        if newest is None or (episode, step) >= newest:
+            # The highest step is never pruned (only steps below the one just added are).
+            self._newest_key[sender] = (episode, step)
+            self.newest[sender] = vector
+            self.has_newest[sender] = True
         oldest = (episode, step - self.keep_steps)
         for key in [k for k in history if k < oldest]:
             del history[key]
@@ -133,12 +146,8 @@ class PeerInbox:
     def freshest(self, receiver: int, now: float, timeout: float) -> tuple[np.ndarray, np.ndarray]:
         """(mask, vectors) of each peer's newest message, if heard less than ``timeout`` ago."""
         peers = self.peers_of(receiver)
-        mask = np.zeros(len(peers), dtype=bool)
-        vectors = np.zeros((len(peers), self.message_dim), dtype=np.float32)
-        for p, j in enumerate(peers):
-            history = {k: v for k, v in self.messages[j].items() if v is not None}
-            if history and now - self.heard_at[j] < timeout:
-                mask[p], vectors[p] = True, history[max(history)]
+        mask = self.has_newest[peers] & (now - self.heard_at[peers] < timeout)
+        vectors = np.where(mask[:, None], self.newest[peers], np.float32(0.0))
         return mask, vectors
 
     def heard_within(self, now: float, timeout: float) -> np.ndarray:

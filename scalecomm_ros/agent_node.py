@@ -294,8 +294,9 @@ class AgentHost(Node):
         self._finish_reload()
 
     def _drops_total(self) -> int:
-        hosted = sum(r.drops.total for r in self.robots.values())
-        return hosted + (self.host_drops.total if self.host_drops is not None else 0)
+        """Drops that are not the fleet's own late messages (the flood gate's evidence)."""
+        hosted = sum(r.drops.foreign for r in self.robots.values())
+        return hosted + (self.host_drops.foreign if self.host_drops is not None else 0)
 
     def _latent_prefilter(self, raw: bytes):
         """A latent message's tag, checked on its bytes (flood_gate's polled mode)."""
@@ -599,7 +600,9 @@ class AgentHost(Node):
         )
 
     def _latent_problem(self, msg: LatentMessage, sender: int):
-        """Content first (cheap and most telling), then who sent it, then whether it is new."""
+        """Content first (cheap and most telling), then who sent it, then whether it is new. A
+        message out of step is named so only once its tag says it is a peer's (a late forgery
+        is a forgery: the flood gate counts it, and not a late peer)."""
         if not 0 <= sender < self.num_robots:
             return ("unknown_agent", f"agent_id {sender} not in 0..{self.num_robots - 1}")
         sent = (int(msg.episode), int(msg.step))
@@ -607,20 +610,28 @@ class AgentHost(Node):
         window = 1 if self.params["mode"] == "lockstep" else 10
         problem = step_problem(sent, now, window) if now is not None else None
         if problem:
-            return (problem, f"from amr_{sender}: episode/step {sent}, now {now}")
+            return self._latent_auth_problem(msg, sender) or (
+                problem,
+                f"from amr_{sender}: episode/step {sent}, now {now}",
+            )
         problem = _vector_problem(msg, self.policy, sender)
         if problem:
             return problem
-        if self.signer.signed:
-            owner = self.owners.get(sender)
-            if owner is None:
-                return ("not_owner", f"amr_{sender} is granted to nobody")
-            bad = self.signer.check(msg.auth, fleet_key.latent_content(msg, self.session, owner))
-            if bad:
-                return (bad, f"a latent message for amr_{sender}")
+        problem = self._latent_auth_problem(msg, sender)
+        if problem:
+            return problem
         if sent <= self.sender_last[sender]:
             return ("replayed", f"amr_{sender} episode/step {sent} again")
         return None
+
+    def _latent_auth_problem(self, msg: LatentMessage, sender: int):
+        if not self.signer.signed:
+            return None
+        owner = self.owners.get(sender)
+        if owner is None:
+            return ("not_owner", f"amr_{sender} is granted to nobody")
+        bad = self.signer.check(msg.auth, fleet_key.latent_content(msg, self.session, owner))
+        return (bad, f"a latent message for amr_{sender}") if bad else None
 
     @_guarded
     def on_observation(self, robot: Robot, msg: Observation) -> None:

@@ -212,6 +212,14 @@ def as_numpy(field, dtype=np.float32) -> np.ndarray:
     return np.asarray(field, dtype=dtype)
 
 
+LATE_REASONS = frozenset({"stale_step", "future_step", "duplicate", "replayed"})
+"""Drop reasons of a fleet message whose tag verified (checked before these are named): it came
+late, early or twice. A fleet of 128 robots in realtime has hundreds of late messages a second
+when it falls behind; they are not a foreign publisher's, so they are not a flood's evidence
+(counted as one, they switched the sim to polled inputs and the fleet off a cliff:
+BENCHMARKS.md "128 robots")."""
+
+
 class DropCounter:
     """Counts dropped inputs by reason, logs at a throttled rate, publishes the tally latched.
 
@@ -258,6 +266,12 @@ class DropCounter:
     @property
     def total(self) -> int:
         return sum(self.counts.values())
+
+    @property
+    def foreign(self) -> int:
+        """Drops a genuine fleet member does not cause (every reason but :data:`LATE_REASONS`):
+        what a flood gate counts."""
+        return sum(n for reason, n in self.counts.items() if reason not in LATE_REASONS)
 
     def publish(self) -> None:
         self.publisher.publish(String(data=json.dumps(self.counts, sort_keys=True)))

@@ -37,8 +37,9 @@ class FloodGateConfig:
     """When a node's fleet inputs switch to batched polling, and back."""
 
     enter_drops_per_s: float = 200.0
-    """Dropped inputs per second (every reason, the whole node) above which inputs are polled.
-    A healthy run drops none; a stale test process or a restarted peer drops a few a second."""
+    """Dropped inputs per second (the whole node; the fleet's own late messages not counted)
+    above which inputs are polled. A healthy run drops none; a stale test process or a
+    restarted peer drops a few a second."""
     leave_drops_per_s: float = 20.0
     """... and below which, for ``calm_s`` in a row, they go back to per-message callbacks."""
     calm_s: float = 10.0
@@ -119,7 +120,8 @@ class FloodGate:
 
     Args:
         node: the node (spun by the executor).
-        drops_total: the node's dropped-input count so far (every reason).
+        drops_total: the node's count so far of dropped inputs that are not the fleet's own
+            (``DropCounter.foreign``: late genuine messages are no flood).
         enabled: whether the node may switch (realtime mode); else inputs stay callbacks.
     """
 

@@ -55,6 +55,7 @@ from scalecomm_ros.common import (
     KPI_TOPIC,
     LABELS_TOPIC,
     LATCHED,
+    LATE_REASONS,
     LATENT_TOPIC,
     LAYOUT_TOPIC,
     RELIABLE,
@@ -140,7 +141,7 @@ class SimNode(Node):
         self.kpi_pub = self.create_publisher(Kpi, KPI_TOPIC, LATCHED)
         self.obs_pubs, self.scan_pubs, self.action_subs = [], [], []
         # The inputs anyone on the domain can flood (scalecomm_ros.flood_gate).
-        self.gate = FloodGate(self, lambda: self.drops.total, p["mode"] == "realtime")
+        self.gate = FloodGate(self, lambda: self.drops.foreign, p["mode"] == "realtime")
         self.robots = [robot_topics(i) for i in range(self.num_robots)]
         for i, names in enumerate(self.robots):
             self.obs_pubs.append(self.create_publisher(Observation, names.observation, RELIABLE))
@@ -258,7 +259,15 @@ class SimNode(Node):
     def on_action(self, topic_id: int, msg: Action) -> None:
         if self.finished:
             return
-        reason = self._action_problem(topic_id, msg) or self._action_auth_problem(topic_id, msg)
+        reason = self._action_problem(topic_id, msg)
+        if reason is None or reason[0] in LATE_REASONS:
+            # A late action is named late only once its tag says it is ours (of this episode,
+            # or of the last one's end): a late forgery is a forgery, and the flood gate counts it.
+            late, reason = reason, self._action_auth_problem(topic_id, msg)
+            if reason and late and self.episode > 0:
+                if self._action_auth_problem(topic_id, msg, self.episode - 1) is None:
+                    reason = late
+            reason = reason or late
         if reason:
             self.drops.drop(*reason)
             return
@@ -285,12 +294,14 @@ class SimNode(Node):
             return ("duplicate", f"amr_{topic_id} step {msg.step}")
         return None
 
-    def _action_auth_problem(self, topic_id: int, msg: Action):
-        """Only the robot's owner speaks for it, and (signed) only for this run and episode."""
+    def _action_auth_problem(self, topic_id: int, msg: Action, episode: int | None = None):
+        """Only the robot's owner speaks for it, and (signed) only for this run and episode
+        (``episode``: another one's)."""
         owner = self.ownership.owners[topic_id]
         if owner is None:
             return ("not_owner", f"amr_{topic_id} is granted to nobody")
-        content = fleet_key.action_content(msg, self.session, self.episode, owner.instance)
+        episode = self.episode if episode is None else episode
+        content = fleet_key.action_content(msg, self.session, episode, owner.instance)
         bad = self.signer.check(msg.auth, content)
         return (bad, f"an action on amr_{topic_id}/action") if bad else None
 

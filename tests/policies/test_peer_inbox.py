@@ -83,8 +83,10 @@ class _ReferenceInbox:
     def __init__(self, num_robots: int, keep_steps: int = 2):
         self.num_robots, self.keep_steps = num_robots, keep_steps
         self.messages = [{} for _ in range(num_robots)]
+        self.heard_at = [-np.inf] * num_robots
 
-    def add(self, sender, episode, step, vector):
+    def add(self, sender, episode, step, vector, heard_at):
+        self.heard_at[sender] = heard_at
         history = self.messages[sender]
         history[(episode, step)] = vector
         for key in [k for k in history if k < (episode, step - self.keep_steps)]:
@@ -100,6 +102,15 @@ class _ReferenceInbox:
         vectors = [self.messages[j].get((episode, step)) for j in self.peers(receiver)]
         mask = [v is not None for v in vectors]
         return mask, [v if v is not None else vec(0.0) for v in vectors]
+
+    def freshest(self, receiver, now, timeout):
+        mask, vectors = [], []
+        for j in self.peers(receiver):
+            history = {k: v for k, v in self.messages[j].items() if v is not None}
+            fresh = bool(history) and now - self.heard_at[j] < timeout
+            mask.append(fresh)
+            vectors.append(history[max(history)] if fresh else vec(0.0))
+        return mask, vectors
 
     def lockstep(self, receiver, episode, step, alive, waited, wait):
         mask, vectors = self.at_step(receiver, episode, step - 1)
@@ -126,14 +137,15 @@ OPS = st.lists(
 @settings(max_examples=300, deadline=None)
 @given(ops=OPS, alive=st.lists(st.booleans(), min_size=4, max_size=4), waited=st.floats(0, 2))
 def test_the_array_inbox_answers_as_the_per_sender_one(ops, alive, waited):
-    """Every read (exact step, known, lockstep wait or give-up) after any sequence of arrivals,
-    losses, prunes and clears, for every receiver and step, equals the per-sender dicts'."""
+    """Every read (exact step, known, lockstep wait or give-up, realtime's freshest) after any
+    sequence of arrivals, losses, prunes and clears, for every receiver and step, equals the
+    per-sender dicts'."""
     inbox, reference = PeerInbox(4, DIM), _ReferenceInbox(4)
     alive = np.array(alive)
     for n, (op, sender, episode, step) in enumerate(ops):
         if op == "add":
             inbox.add(sender, episode, step, vec(n + 1), heard_at=float(n))
-            reference.add(sender, episode, step, vec(n + 1))
+            reference.add(sender, episode, step, vec(n + 1), heard_at=float(n))
         elif op == "lost":
             inbox.mark_lost(sender, episode, step)
             reference.mark_lost(sender, episode, step)
@@ -141,6 +153,11 @@ def test_the_array_inbox_answers_as_the_per_sender_one(ops, alive, waited):
             inbox.clear()
             reference.messages = [{} for _ in range(4)]
     for receiver in range(4):
+        for now in (len(ops) - 3.5, len(ops) + 0.5):
+            mask, vectors = inbox.freshest(receiver, now=now, timeout=2.0)
+            want_mask, want_vectors = reference.freshest(receiver, now=now, timeout=2.0)
+            assert mask.tolist() == want_mask
+            np.testing.assert_array_equal(vectors, want_vectors)
         for episode in range(2):
             silent = inbox.silent(episode, 2, alive)
             for step in range(8):

@@ -3,6 +3,8 @@
 Bad latent messages (to the agent), bad observations (to amr_0's agent) and bad actions (to the
 sim). It waits for the sim's /sim/kpi to know the current step, so "stale" and "future" are
 relative to the running episode. Prints ``done`` when everything was sent and acknowledged.
+The run is signed and this process has no key: a message out of step is named late only once its
+tag verifies, so its out-of-step copies count as forgeries (the reason its tag fails).
 """
 
 import math
@@ -44,8 +46,8 @@ def latents(step):
         ("latent_not_unit", msg(latent=[0.5] * 32)),
         ("unknown_agent", msg(agent_id=57)),
         ("own_agent_id", msg(agent_id=0)),
-        ("stale_step", msg(step=step - STALE_BY)),
-        ("future_step", msg(step=step + 100)),
+        ("not_owner", msg(step=step - STALE_BY)),  # out of step, and nobody owns amr_1
+        ("not_owner", msg(step=step + 100)),
         ("bad_prototype_id", msg(latent=[], proto=999)),
     ]
 
@@ -82,8 +84,8 @@ def actions(step):
     return [
         ("out_of_range", msg(choice=42)),
         ("wrong_agent_id", msg(agent_id=1)),
-        ("stale_step", msg(step=max(0, step - 3) if step >= 3 else 0)),
-        ("future_step", msg(step=step + 50)),
+        ("unsigned", msg(step=max(0, step - 3) if step >= 3 else 0)),  # out of step, no tag
+        ("unsigned", msg(step=step + 50)),
     ]
 
 

@@ -312,3 +312,61 @@ def test_a_forged_action_for_an_owned_robot_is_never_applied_on_either_input_pat
     finally:
         sim.ownership.owners[0] = None
         sim.pending = {}
+
+
+def test_out_of_step_messages_are_late_only_when_genuine_and_only_forgeries_count_as_a_flood(
+    nodes,
+):
+    """A genuine action or latent message out of step is dropped as late (stale_step,
+    future_step) and is no flood evidence: a 128-robot fleet that falls behind sends hundreds of
+    them a second, and taking them for a flood switched the sim to polled inputs and the fleet
+    off a cliff. The same message with a tag made without the key is a forgery (bad_signature)
+    whatever its step, and the flood gate counts it."""
+    import os
+    import time
+
+    import numpy as np
+    from scalecomm_msgs.msg import Action, LatentMessage
+
+    from scalecomm_ros import fleet_key
+    from scalecomm_ros.fleet import Owner
+
+    host, sim = nodes
+    sim.ownership.owners[0] = Owner(host.instance, heard_at=time.monotonic())
+    sim_owner = "feedc0de00000000"
+    host.owners[2] = sim_owner
+    last = host.robots[0].last
+    host.robots[0].last = (1, 20)  # the host decides step 21 of episode 1 next
+    try:
+        action = Action()
+        action.agent_id, action.step, action.choice = 0, int(sim.world.step_count[0]) + 1, 0
+        content = fleet_key.action_content(action, sim.session, sim.episode, host.instance)
+        action.auth = list(host.signer.tag(content))
+        evidence, late = sim.gate.drops_total(), sim.drops.counts.get("future_step", 0)
+        sim.on_action(0, action)
+        assert sim.drops.counts.get("future_step", 0) == late + 1
+        assert sim.gate.drops_total() == evidence
+        action.auth = list(os.urandom(16))
+        sim.on_action(0, action)
+        assert sim.gate.drops_total() == evidence + 1 and not sim.pending
+
+        latent = LatentMessage()
+        latent.agent_id, latent.episode, latent.step, latent.prototype_id = 2, 0, 3, 0
+        vec = np.ones(host.policy.message_dim, np.float32)
+        latent.latent = (vec / np.linalg.norm(vec)).tolist()
+        latent.auth = list(
+            host.signer.tag(fleet_key.latent_content(latent, host.session, sim_owner))
+        )
+        counts = host.host_drops.counts
+        evidence, late = host.gate.drops_total(), counts.get("stale_step", 0)
+        host.on_latent(latent)
+        assert counts.get("stale_step", 0) == late + 1
+        assert host.gate.drops_total() == evidence
+        latent.auth = list(os.urandom(16))
+        host.on_latent(latent)
+        assert host.gate.drops_total() == evidence + 1
+        assert not host.inbox.has(2, 0, 3)  # a late message is not used either
+    finally:
+        sim.ownership.owners[0] = None
+        sim.pending = {}
+        host.robots[0].last = last

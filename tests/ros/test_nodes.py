@@ -218,8 +218,8 @@ def test_bad_input_is_dropped_counted_and_survived(procs, ros_env, untrained_pol
         return counts if all(counts.get(r, 0) >= n for r, n in want.items()) else None
 
     # Polled, not read after a fixed pause: when the counts go out depends on the free CPU.
-    poll_until(lambda: counted("/amr_0/agent/dropped", want_agent), 120, "the agent's drops")
-    poll_until(lambda: counted("/sim/dropped", want_sim), 120, "the sim's drops")
+    for topic, want in (("/amr_0/agent/dropped", want_agent), ("/sim/dropped", want_sim)):
+        poll_until(lambda t=topic, w=want: counted(t, w), 120, f"{dict(want)} on {topic}")
     # Both still run, and the agent still decides.
     assert sim.popen.poll() is None and agent.popen.poll() is None
     before = _latched_json(ros_env, "/amr_0/agent/status").get("decisions", 0)
