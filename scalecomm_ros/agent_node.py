@@ -65,6 +65,7 @@ from scalecomm_ros.common import (
     float_array,
     latent_qos,
     make_executor,
+    median_and_p99,
     parse_layout_message,
     parse_own_args,
     robot_topics,
@@ -129,8 +130,8 @@ class Robot:
         self.memory_episode = -1
 
     def status(self, host) -> dict:
-        lat = np.asarray(self.latencies) * 1e3
-        forward = np.asarray(host.forward_times) * 1e3
+        latency_median, latency_p99 = median_and_p99(self.latencies)
+        forward_median, forward_p99 = host.forward_stats()
         return {
             "agent_id": self.id,
             "live": self.granted and self.ready,
@@ -141,13 +142,13 @@ class Robot:
             # The light agent's promise (ONNX path): this process never imported torch.
             "torch_imported": "torch" in sys.modules,
             # The batched forward pass alone (a host's robots share it) [ms].
-            "forward_ms_median": float(np.median(forward)) if len(forward) else None,
-            "forward_ms_p99": float(np.percentile(forward, 99)) if len(forward) else None,
+            "forward_ms_median": forward_median,
+            "forward_ms_p99": forward_p99,
             "instance": host.instance,
             "hosted_robots": len(host.robots),
             "dropped": self.drops.counts,
-            "latency_ms_median": float(np.median(lat)) if len(lat) else None,
-            "latency_ms_p99": float(np.percentile(lat, 99)) if len(lat) else None,
+            "latency_ms_median": latency_median,
+            "latency_ms_p99": latency_p99,
             # This process's CPU since this robot went live (a host's robots share it) [s].
             "cpu_s_since_live": time.process_time() - self.cpu_at_live if self.ready else 0.0,
         }
@@ -186,6 +187,7 @@ class AgentHost(Node):
         self.instance = os.urandom(8).hex()
         self.robots = {i: Robot(i) for i in ids}
         self.forward_times: deque = deque(maxlen=1000)  # seconds per batched forward pass
+        self._forward_stats: tuple | None = None  # (when, (median, p99)) of forward_times
         self.reload_pool = None  # the worker thread that opens a reloaded policy file
         self.reloads: deque = deque()  # its pending openings (futures), oldest first
         # A named file is checked now (missing, corrupt); its layout once the sim is known.
@@ -281,6 +283,16 @@ class AgentHost(Node):
                 f"still joining: amr_{waiting} (granted by the sim: "
                 f"{[r.id for r in self.robots.values() if r.granted]})"
             )
+
+    def forward_stats(self) -> tuple[float | None, float | None]:
+        """Median and p99 of the batched forward pass [ms], shared by every robot of the host:
+        computed at most once a second, not once per robot's status (at 128 robots the
+        statuses' percentiles were an eighth of the host's time)."""
+        now = time.monotonic()
+        cached = self._forward_stats
+        if cached is None or now - cached[0] >= 1.0:
+            cached = self._forward_stats = (now, median_and_p99(self.forward_times))
+        return cached[1]
 
     def _publish_statuses(self) -> None:
         """Every robot's status every 2 s once live (and after every 50 decisions)."""

@@ -192,6 +192,15 @@ LATCHED = QoSProfile(
 SENSOR = qos_profile_sensor_data
 
 
+def median_and_p99(seconds) -> tuple[float | None, float | None]:
+    """Median and 99th percentile of durations in seconds, in ms (one sort for both);
+    (None, None) for none."""
+    if not len(seconds):
+        return None, None
+    median, p99 = np.percentile(np.asarray(seconds) * 1e3, [50, 99])
+    return float(median), float(p99)
+
+
 def float_array(values: np.ndarray) -> array.array:
     """numpy -> array('f'), the fast way to fill a float32[] message field."""
     out = array.array("f")

@@ -66,6 +66,7 @@ from scalecomm_ros.common import (
     float_array,
     int8_array,
     layout_message,
+    median_and_p99,
     robot_topics,
     spin_node,
 )
@@ -514,7 +515,7 @@ class SimNode(Node):
     def publish_status(self, kpis: dict | None = None) -> None:
         """``/sim/status`` every 10 s and at an episode's end: the window's timings (the costs of
         a step: world, publishing, the agents' round trip) and the run's counters."""
-        trips = np.asarray(self.round_trips) * 1e3
+        trip_median, trip_p99 = median_and_p99(self.round_trips)
         w, now = self.window, time.monotonic()
         steps = max(w["steps"], 1)
         status = {
@@ -522,8 +523,8 @@ class SimNode(Node):
             "window_s": now - w["since"],
             "window_steps": w["steps"],
             # From our observation publish to an action's receipt (agents' whole loop) [ms].
-            "round_trip_ms_median": float(np.median(trips)) if len(trips) else None,
-            "round_trip_ms_p99": float(np.percentile(trips, 99)) if len(trips) else None,
+            "round_trip_ms_median": trip_median,
+            "round_trip_ms_p99": trip_p99,
             "cpu_s_since_start": time.process_time() - getattr(self, "cpu_at_start", 0.0),
             "world_ms_per_step": 1e3 * w["world_s"] / steps,
             "publish_ms_per_step": 1e3 * w["publish_s"] / steps,

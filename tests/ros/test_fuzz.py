@@ -370,3 +370,28 @@ def test_out_of_step_messages_are_late_only_when_genuine_and_only_forgeries_coun
         sim.ownership.owners[0] = None
         sim.pending = {}
         host.robots[0].last = last
+
+
+def test_a_hosts_statuses_share_one_forward_pass_summary_a_second(nodes):
+    """Every robot's status carries the host's forward-pass median and p99 (one batched pass
+    serves them all), summarised once a second rather than once per robot: the same figures as
+    numpy's, and new samples show in the next second's summary."""
+    import numpy as np
+
+    from scalecomm_ros.common import median_and_p99
+
+    host, _ = nodes
+    times = list(np.random.default_rng(0).uniform(0.001, 0.005, size=200))
+    host.forward_times.clear()
+    host.forward_times.extend(times)
+    host._forward_stats = None
+    statuses = [host.status_of(robot) for robot in host.robots.values()]
+    want = np.asarray(times) * 1e3
+    for status in statuses:
+        assert status["forward_ms_median"] == pytest.approx(float(np.median(want)))
+        assert status["forward_ms_p99"] == pytest.approx(float(np.percentile(want, 99)))
+    host.forward_times.append(1.0)  # a slow pass: within the second, the summary stands
+    assert host.status_of(host.robots[0])["forward_ms_p99"] == statuses[0]["forward_ms_p99"]
+    host._forward_stats = (host._forward_stats[0] - 1.0, host._forward_stats[1])  # a second on
+    assert host.status_of(host.robots[0])["forward_ms_p99"] > statuses[0]["forward_ms_p99"]
+    assert median_and_p99([]) == (None, None)
