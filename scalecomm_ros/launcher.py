@@ -125,6 +125,13 @@ def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=count(0), default=0)
     parser.add_argument("--real-time-factor", type=number(), default=1.0)
     parser.add_argument(
+        "--startup-timeout",
+        type=number(),
+        default=60.0,
+        help="wall seconds the sim waits for every agent before step 0; after that it starts "
+        "with the live ones (their missing actions count as missed)",
+    )
+    parser.add_argument(
         "--policy", help="TorchScript policy (default: the shipped one whose layout fits)"
     )
     parser.add_argument("--token", action="store_true", help="agents send prototype ids only")
@@ -263,6 +270,7 @@ def _sim_parameters(args, trajectory: str) -> list[str]:
         "episodes": args.episodes,
         "seed": args.seed,
         "expected_agents": args.agents,
+        "startup_timeout": float(args.startup_timeout),
         "real_time_factor": args.real_time_factor,
         "trajectory_png": trajectory,
         "wait_for_recorder": bool(args.record),

@@ -494,3 +494,17 @@ def test_discovery_range_and_static_peers_reach_every_child():
     assert env["ROS_STATIC_PEERS"] == "10.0.0.5;10.0.0.6" and env["ROS_DOMAIN_ID"] == "7"
     assert build_arg_parser().parse_args(["warehouse"]).discovery_range == "LOCALHOST"
     assert "ROS_STATIC_PEERS" not in ros_environment(7, {"ROS_STATIC_PEERS": "x"})
+
+
+def test_startup_timeout_reaches_the_sim_and_a_bad_one_is_refused():
+    """``launch --startup-timeout S`` is the sim's ``startup_timeout`` (how long step 0 waits
+    for every agent); zero or a negative number is one argparse error, nothing started."""
+    from scalecomm_ros.launcher import _sim_parameters, build_arg_parser
+
+    args = build_arg_parser().parse_args(["warehouse", "--startup-timeout", "200"])
+    params = _sim_parameters(args, "")
+    assert params[params.index("startup_timeout:=200.0") - 1] == "-p"
+    default = _sim_parameters(build_arg_parser().parse_args(["warehouse"]), "")
+    assert "startup_timeout:=60.0" in default  # the sim's own default
+    run = _run([*CLI, "launch", "warehouse", "--startup-timeout", "0"])
+    assert run.returncode == 2 and "--startup-timeout" in run.stderr

@@ -79,7 +79,9 @@ def test_a_flood_of_forgeries_leaves_a_lockstep_run_exactly_as_it_was(
     all well-formed, timed to the current step) from a node without the key."""
     flood = procs(PYTHON, FLOODER, "--rate", "10000", "--seconds", "600", "--robots", "3")
     flood.wait_for_line(lambda line: line.startswith("flooding"), 60)
-    domain = ["--domain-id", ros_env["ROS_DOMAIN_ID"]]
+    # The agents start while the flood runs: on a loaded machine (the suite's other worker)
+    # that has taken past the sim's default 60 s, and a start without every agent is not exact.
+    domain = ["--domain-id", ros_env["ROS_DOMAIN_ID"], "--startup-timeout", "200"]
     kpis, _ = _launch(ros_env, tmp_path, policy, *domain, steps=20, record=False)
     ref = _in_process(policy, 20)
     for key in KPI_KEYS:
