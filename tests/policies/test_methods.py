@@ -205,3 +205,24 @@ def test_per_agent_rows_run_their_own_network():
         _, _, u0 = policy.nets[3].sense(same[:1])
     assert not torch.allclose(u[0], u[1])  # different agents, different networks
     torch.testing.assert_close(u[3], u0[0])
+
+
+def test_peer_rows_equal_advanced_indexing_values_and_gradients():
+    """The peers' rows of every receiver, taken by one index_select (the fast form), are
+    x[..., peers, :] exactly, for messages, read messages and masks, and so are the gradients
+    a receiver's loss sends back to each sender's row."""
+    import torch
+
+    from policies.policy import _peer_rows, peer_table
+
+    peers = peer_table(5)
+    x = torch.randn(3, 7, 5, 6, requires_grad=True)
+    fast = _peer_rows(x, peers)
+    slow = x[..., peers, :]
+    assert torch.equal(fast, slow)
+    weights = torch.randn_like(slow)
+    (grad_fast,) = torch.autograd.grad((fast * weights).sum(), x)
+    (grad_slow,) = torch.autograd.grad((slow * weights).sum(), x)
+    torch.testing.assert_close(grad_fast, grad_slow)
+    mask = torch.rand(4, 5) > 0.5
+    assert torch.equal(_peer_rows(mask, peers, dim=1), mask[:, peers])
