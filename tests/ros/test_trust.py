@@ -90,9 +90,13 @@ def test_a_flood_of_forgeries_leaves_a_lockstep_run_exactly_as_it_was(
     report = json.loads((tmp_path / "kpi.json").read_text())
     sim_drops = report["sim_status"][-1]["dropped"]
     agent_drops = [a["dropped"] for a in report["agent_status"].values()]
-    # The flood reached the sim and every agent (how much of it they read is the free CPU's).
-    assert sum(sim_drops.values()) > 0, sim_drops
-    assert all(sum(d.values()) > 0 for d in agent_drops), agent_drops
+    # The flood was there: the fleet dropped forgeries. Which node read how many in a run of a
+    # few seconds is the free CPU's (and its discovery's): on a loaded CI machine the sim once
+    # read none of them in the whole run, so no single node is required to.
+    assert sum(sim_drops.values()) + sum(sum(d.values()) for d in agent_drops) > 0, (
+        sim_drops,
+        agent_drops,
+    )
     assert flood.popen.poll() is None
 
 
