@@ -102,6 +102,17 @@ def old_run(tree: Path, env: str, method: str, iterations: int) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
+def new_run_child(env: str, method: str, iterations: int) -> dict:
+    """:func:`new_run` in a fresh child process, as the former trainer's runs are: run after
+    run in one process, the one trainer's CPU per step crept up by up to 40 % (allocator and
+    caches), which made the pairs compare a worn process with fresh ones."""
+    run = subprocess.run(
+        [sys.executable, __file__, "--child", env, method, str(iterations)], cwd=ROOT,
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+    return json.loads(run.stdout.strip().splitlines()[-1])
+
+
 def per_step(means: dict) -> float:
     """CPU seconds per env step."""
     return means["cpu_s"] / means["env_steps"]
@@ -116,7 +127,12 @@ def main(argv=None) -> int:
     parser.add_argument("--old-tree", type=Path, help="checkout of the pre-merge revision")
     parser.add_argument("--pairs", type=int, default=2, help="new/old pairs with --old-tree")
     parser.add_argument("--json", help="write the figures here")
+    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)  # env method iterations
     args = parser.parse_args(argv)
+    if args.child:
+        env, method, iterations = args.child
+        print(json.dumps(new_run(env, method, int(iterations))))
+        return 0
     out: dict = {"env": args.env, "method": args.method, "load": os.getloadavg()[0]}
     new = new_run(args.env, args.method, args.iterations)
     out["new"] = new
@@ -136,7 +152,7 @@ def main(argv=None) -> int:
     if args.old_tree:
         ratios = []
         for _ in range(args.pairs):
-            a = new_run(args.env, args.method, args.iterations)
+            a = new_run_child(args.env, args.method, args.iterations)
             b = old_run(args.old_tree, args.env, args.method, args.iterations)
             ratios.append(per_step(a) / per_step(b))
             print(f"  pair: new {per_step(a) * 1e3:.3f} ms CPU / env step, old "

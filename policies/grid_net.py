@@ -103,10 +103,20 @@ class GridBody(nn.Module):
         agent: Tensor,
     ) -> Tensor:
         """x = relu(W_t [z ; c ; s ; onehot(i)]) (B, trunk)."""
-        present = peer_mask & self.use_comm
-        peer_in = peers * present.unsqueeze(-1).to(peers.dtype)
-        flags = present.unsqueeze(-1).to(z.dtype)
-        c = F.relu(self.reader(torch.cat([peer_in, flags], dim=-1).flatten(1)))
+        present = (peer_mask & self.use_comm).to(z.dtype)  # (B, P)
+        peer_in = peers * present.unsqueeze(-1)
+        # The reader's weight is laid out per peer as [its r read values, its present flag]
+        # (the checkpoints' format); multiplying by the two parts of it apart gives what the
+        # Linear on the concatenation gave without building that (B, P, r + 1) copy, about a
+        # tenth of the reader's forward and backward at the update's shapes.
+        B, P, r = peer_in.shape
+        w = self.reader.weight.view(self.reader.out_features, P, r + 1)
+        c = torch.addmm(
+            self.reader.bias,
+            peer_in.reshape(B, P * r),
+            w[:, :, :r].reshape(self.reader.out_features, P * r).t(),
+        )
+        c = F.relu(c + present @ w[:, :, r].t())
         parts = [z, c]
         if self.use_comm:
             parts.append(own)

@@ -272,10 +272,14 @@ class CommPolicy(nn.Module):
         """(B, P, r) peers' messages (B, P, d) as receiver ``receiver`` (B,) reads them."""
         if not self.sends:
             return sent.new_zeros((*sent.shape[:-1], self.read_dim))
-        if not self.dial:
-            sent = sent.detach()
-        read = self.route(receiver, lambda net, i: (net.read(_take(sent, i)),))[0]
-        return read if self.dial else read.detach()
+        if self.dial:
+            return self.route(receiver, lambda net, i: (net.read(_take(sent, i)),))[0]
+        # Detached methods read without a graph: nothing backpropagates through it, and
+        # building one cost the update a saved copy of every layer's input. (``sent`` itself is
+        # detached too: a method whose read is the identity would hand it back attached.)
+        sent = sent.detach()
+        with torch.no_grad():
+            return self.route(receiver, lambda net, i: (net.read(_take(sent, i)),))[0]
 
     def context(
         self, z: Tensor, obs: Tensor, u: Tensor, peers: Tensor, peer_mask: Tensor, agent: Tensor

@@ -226,3 +226,36 @@ def test_peer_rows_equal_advanced_indexing_values_and_gradients():
     torch.testing.assert_close(grad_fast, grad_slow)
     mask = torch.rand(4, 5) > 0.5
     assert torch.equal(_peer_rows(mask, peers, dim=1), mask[:, peers])
+
+
+@pytest.mark.parametrize("num_agents", [1, 2, 5])
+def test_grid_reader_equals_the_linear_on_messages_and_flags_concatenated(num_agents):
+    """The grid reader multiplies by the two parts of its weight apart (no concatenated copy);
+    it must give what ``reader(cat([peer_in, flags]).flatten(1))`` gave, values and gradients,
+    so every grid checkpoint (weights laid out per peer as [read values, present flag]) reads
+    its messages as it was trained to; a policy of one agent (no peers) too."""
+    from policies.grid_net import GridBody, GridNetConfig
+
+    torch.manual_seed(0)
+    net = GridBody(7, num_agents, 3, GridNetConfig(), read_dim=6, uses_messages=True, message_dim=4)
+    B, P = 11, num_agents - 1
+    z = torch.randn(B, net.latent_dim)
+    own, obs = torch.randn(B, 4), torch.randn(B, 7)
+    peers = torch.randn(B, P, 6, requires_grad=True)
+    mask = torch.rand(B, P) > 0.4
+    agent = torch.randint(0, num_agents, (B,))
+
+    def concatenated() -> torch.Tensor:
+        flags = mask.unsqueeze(-1).float()
+        c = F.relu(net.reader(torch.cat([peers * flags, flags], dim=-1).flatten(1)))
+        return F.relu(net.trunk(torch.cat([z, c, own, net.agent_ids[agent]], dim=-1)))
+
+    fast, slow = net.context(z, obs, own, peers, mask, agent), concatenated()
+    torch.testing.assert_close(fast, slow)
+    wrt = [peers, net.reader.weight, net.reader.bias]
+    for a, b in zip(
+        torch.autograd.grad(fast.square().sum(), wrt, allow_unused=True),
+        torch.autograd.grad(slow.square().sum(), wrt, allow_unused=True),
+        strict=True,
+    ):
+        torch.testing.assert_close(a, b)
