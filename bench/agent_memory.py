@@ -1,14 +1,15 @@
 """What a standalone agent's resident memory is made of, import by import, per runtime.
 
     python bench/agent_memory.py --runtime onnx
+    python bench/agent_memory.py --runtime numpy
     python bench/agent_memory.py --runtime torchscript
 
 In a fresh process: the RSS after Python itself, numpy, rclpy, the agent node's module (its
 messages, the fleet and wire code, the observation layout), the runtime's library (onnxruntime
-or torch) and the shipped small policy opened on that runtime (:class:`policies.runtime.
-PolicyRuntime`, warmed up), and which heavy packages are loaded by then. A running agent adds its
-node (the DDS participant, its readers and writers): ``bench/ros_loop.py`` reports the whole
-process.
+or torch; none for numpy, which runs the ONNX graph itself) and the shipped small policy opened
+on that runtime (:class:`policies.runtime.PolicyRuntime`, warmed up), and which heavy packages
+are loaded by then. A running agent adds its node (the DDS participant, its readers and
+writers): ``bench/ros_loop.py`` reports the whole process.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ HEAVY = ("torch", "onnxruntime", "scipy", "pymunk", "matplotlib", "sklearn", "ra
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--runtime", choices=("onnx", "torchscript"), default="onnx")
+    parser.add_argument("--runtime", choices=("onnx", "numpy", "torchscript"), default="onnx")
     args = parser.parse_args(argv)
     process = psutil.Process()
     rows = []
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
         import onnxruntime  # noqa: F401
 
         stage("+ onnxruntime")
-    else:
+    elif args.runtime == "torchscript":
         import torch  # noqa: F401
 
         stage("+ torch")

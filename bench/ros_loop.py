@@ -335,16 +335,21 @@ def print_forward_ratios(rows: list[dict]) -> None:
     lines = []
     for r in rows:
         ref = script.get(tuple(r[k] for k in key))
-        if r.get("ran_on") != "onnx" or ref is None or not ref.get("forward_ms_p99_worst"):
+        if (
+            r.get("ran_on") not in ("onnx", "numpy")
+            or ref is None
+            or not ref.get("forward_ms_p99_worst")
+        ):
             continue
         p99 = (r.get("forward_ms_p99_worst") or 0.0) / ref["forward_ms_p99_worst"]
         median = (r.get("forward_ms_median") or 0.0) / (ref.get("forward_ms_median") or 1.0)
         lines.append(
-            f"| {r['robots']} | {r['processes']} | {r['mode']} | {median:.2f} | {p99:.2f} |"
+            f"| {r['robots']} | {r['processes']} | {r['mode']} | {r['ran_on']} | {median:.2f} | "
+            f"{p99:.2f} |"
         )
     if lines:
-        print("\n| robots | processes | mode | forward median onnx / torchscript | p99 |")
-        print("|---|---|---|---|---|")
+        print("\n| robots | processes | mode | runtime | forward median / torchscript's | p99 |")
+        print("|---|---|---|---|---|---|")
         print("\n".join(lines))
 
 
@@ -450,7 +455,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--runtimes",
         nargs="+",
-        choices=("torchscript", "onnx", "auto"),
+        choices=("torchscript", "onnx", "numpy", "auto"),
         default=["torchscript", "onnx"],
         help="each run once per runtime (the soak: the first)",
     )

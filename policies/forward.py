@@ -1,6 +1,7 @@
-"""The forward pass of a policy file on numpy arrays, by runtime: TorchScript or ONNX Runtime.
+"""The forward pass of a policy file on numpy arrays, by runtime: TorchScript, ONNX Runtime, or
+the ONNX copy's graph run by numpy alone (:mod:`policies.numpy_graph`).
 
-Both take and give what the file's ``forward`` does (:mod:`policies.export`): flat observations
+All take and give what the file's ``forward`` does (:mod:`policies.export`): flat observations
 (B, D), robot ids (B,), peer messages (B, P, d) and mask (B, P), memory (B, S) -> logits
 (B, K + 1), messages (B, d), symbols (B,), memory (B, S). Neither imports its library before it
 is built, so importing this module costs neither torch nor onnxruntime. Which one an agent runs,
@@ -93,6 +94,39 @@ class OnnxForward:
             "state": np.ascontiguousarray(states, dtype=np.float32),
         }
         return tuple(self.session.run(None, {name: feed[name] for name in self.inputs}))
+
+
+class NumpyForward:
+    """The ONNX copy's graph run by numpy (:class:`~policies.numpy_graph.NumpyGraph`): no
+    library beyond numpy, the lightest agent; its forward pass costs more Python per call than
+    ONNX Runtime's (BENCHMARKS.md "Inference runtimes")."""
+
+    name = "numpy"
+
+    def __init__(self, path: str | Path):
+        from policies.numpy_graph import NumpyGraph
+
+        self.path = Path(path)
+        self.graph = NumpyGraph(path)
+        self.inputs = self.graph.inputs
+        self.metadata = dict(self.graph.metadata)
+
+    def __call__(self, obs, robots, peer_messages, peer_mask, states) -> tuple[np.ndarray, ...]:
+        """(logits, message, symbol, state) of B robots."""
+        feed = {
+            "obs": np.ascontiguousarray(obs, dtype=np.float32),
+            "agent": np.ascontiguousarray(robots, dtype=np.int64),
+            "peer_messages": np.ascontiguousarray(peer_messages, dtype=np.float32),
+            "peer_mask": np.ascontiguousarray(peer_mask, dtype=bool),
+            "state": np.ascontiguousarray(states, dtype=np.float32),
+        }
+        return tuple(self.graph.run({name: feed[name] for name in self.inputs}))
+
+
+def numpy_cache_path(policy_path: str | Path, digest: str) -> Path:
+    """Where the numpy form of the ONNX copy is kept: beside the ONNX copy, ``.npz`` added."""
+    onnx = onnx_cache_path(policy_path, digest)
+    return onnx.with_name(onnx.name + ".npz")
 
 
 def onnx_cache_path(policy_path: str | Path, digest: str) -> Path:

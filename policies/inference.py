@@ -12,13 +12,17 @@ state)``, here on numpy arrays in and out:
   folder is read-only) and records the SHA-256 of the ``.pt`` it came from and the ONNX Runtime
   version that checked it, so a copy of another file, or of an older version of the same file,
   is never run;
+* ``numpy``: the same checked ONNX graph run by numpy alone (:class:`~policies.forward.
+  NumpyForward`, :mod:`policies.numpy_graph`), made and checked with the ONNX copy and kept
+  beside it as ``<copy>.npz``: the lightest agent process (no torch, no onnxruntime), at a
+  slower forward pass;
 * ``auto``: :data:`AUTO_RUNTIME`, the faster one as measured (BENCHMARKS.md "Inference
   runtimes").
 
-A file the ONNX path cannot convert, or whose copy fails the check, runs on TorchScript after
-one warning line that says why. This module imports neither torch nor onnxruntime until a runtime
-needs it: with a checked copy in its cache, an agent on the ONNX path never imports torch (one
-that has to convert makes the copy in a child process).
+A file the ONNX or numpy path cannot convert, or whose copy fails the check, runs on TorchScript
+after one warning line that says why. This module imports neither torch nor onnxruntime until a
+runtime needs it: with a checked copy in its cache, an agent on the ONNX or numpy path never
+imports torch (one that has to convert makes the copy in a child process).
 """
 
 from __future__ import annotations
@@ -30,14 +34,17 @@ from pathlib import Path
 
 from policies.forward import (
     SOURCE_KEY,
+    NumpyForward,
     OnnxForward,
     TorchScriptForward,
+    numpy_cache_path,
     onnx_cache_path,
     ort_version,
 )
+from policies.numpy_graph import FORMAT as NUMPY_FORMAT
 from policies.policy_file import PolicyFile, file_digest
 
-RUNTIMES = ("torchscript", "onnx", "auto")
+RUNTIMES = ("torchscript", "onnx", "numpy", "auto")
 """The runtime names an agent accepts (``--runtime``, the ``runtime`` parameter)."""
 AUTO_RUNTIME = "onnx"
 """What ``auto`` runs: ONNX Runtime's forward pass, called once per 100 ms as an agent calls
@@ -105,26 +112,54 @@ def onnx_forward(policy: PolicyFile) -> tuple[OnnxForward | None, str]:
     return OnnxForward(result["path"]), ""
 
 
+def _current_numpy_copy(cache: Path, digest: str) -> NumpyForward | None:
+    """The cached numpy form if it was made from this very file in this format; else None."""
+    if not cache.is_file():
+        return None
+    try:
+        forward = NumpyForward(cache)
+    except Exception:  # truncated, foreign, another format: convert again
+        return None
+    meta = forward.metadata
+    if meta.get(SOURCE_KEY) != digest or meta.get("numpy_graph_format") != str(NUMPY_FORMAT):
+        return None
+    return forward
+
+
+def numpy_forward(policy: PolicyFile) -> tuple[NumpyForward | None, str]:
+    """(the checked numpy form of ``policy``'s ONNX copy, '') or (None, why not)."""
+    digest = file_digest(policy.path)
+    cached = _current_numpy_copy(numpy_cache_path(policy.path, digest), digest)
+    if cached is not None:
+        return cached, ""
+    result = convert_policy(policy.path).get("numpy") or {}
+    if not result.get("ok"):
+        return None, f"its numpy copy was refused: {result.get('reason', 'no reason given')}"
+    return NumpyForward(result["path"]), ""
+
+
 def _warn_on_stderr(text: str) -> None:
     print(f"warning: {text}", file=sys.stderr)
 
 
 def open_forward(
     policy: PolicyFile, runtime: str = DEFAULT_RUNTIME, one_thread: bool = True, warn=None
-) -> TorchScriptForward | OnnxForward:
-    """The forward pass of ``policy`` on ``runtime`` (:data:`RUNTIMES`); on the ONNX path a
-    file that cannot be converted or checked runs on TorchScript after one ``warn`` line
+) -> TorchScriptForward | OnnxForward | NumpyForward:
+    """The forward pass of ``policy`` on ``runtime`` (:data:`RUNTIMES`); on the ONNX or numpy
+    path a file that cannot be converted or checked runs on TorchScript after one ``warn`` line
     (default: ``warning: ...`` on stderr).
 
     Returns:
-        A :class:`TorchScriptForward` or an :class:`OnnxForward`.
+        A :class:`TorchScriptForward`, :class:`OnnxForward` or :class:`NumpyForward`.
     """
     check_runtime(runtime)
-    if (AUTO_RUNTIME if runtime == "auto" else runtime) == "onnx":
-        forward, why = onnx_forward(policy)
+    chosen = AUTO_RUNTIME if runtime == "auto" else runtime
+    if chosen in ("onnx", "numpy"):
+        forward, why = onnx_forward(policy) if chosen == "onnx" else numpy_forward(policy)
         if forward is not None:
             return forward
-        (warn or _warn_on_stderr)(f"{policy.path}: running on TorchScript, not ONNX Runtime: {why}")
+        path = "ONNX Runtime" if chosen == "onnx" else "numpy"
+        (warn or _warn_on_stderr)(f"{policy.path}: running on TorchScript, not {path}: {why}")
     from policies.export import with_module
 
     return TorchScriptForward(with_module(policy), one_thread)

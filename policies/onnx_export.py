@@ -38,11 +38,14 @@ from policies.forward import (
     ONNX_INPUTS,
     ONNX_OUTPUTS,
     SOURCE_KEY,
+    NumpyForward,
     OnnxForward,
     TorchScriptForward,
     onnx_cache_path,
     ort_version,
 )
+from policies.numpy_graph import FORMAT as NUMPY_FORMAT
+from policies.numpy_graph import write_numpy_graph
 from policies.policy_file import PolicyFileError, file_digest
 
 OPSET = 18
@@ -257,34 +260,72 @@ def convert(path: str | Path, out: str | Path | None = None) -> dict:
     """Convert the policy file ``path`` and check the copy; write it to ``out`` (default: its
     cache, :func:`policies.inference.onnx_cache_path`) only when the check passed.
 
+    The numpy form of the same graph (:mod:`policies.numpy_graph`) is made and checked beside
+    it (``<out>.npz``), on its own: it needs neither ONNX Runtime nor the ONNX copy's check.
+
     Returns:
-        ``{"ok", "reason", "path", **worst differences}`` (JSON-able).
+        ``{"ok", "reason", "path", **worst differences, "numpy": the same for the numpy
+        form}`` (JSON-able).
     """
     try:
         policy = load_policy(path)
     except PolicyFileError as err:
-        return {"ok": False, "reason": str(err), "path": ""}
+        return {
+            "ok": False,
+            "reason": str(err),
+            "path": "",
+            "numpy": {"ok": False, "reason": str(err)},
+        }
     digest = file_digest(policy.path)
     out = Path(out) if out is not None else onnx_cache_path(policy.path, digest)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(suffix=".onnx", dir=out.parent)
     except OSError as err:
-        return {"ok": False, "reason": f"cannot write beside {out}: {err}", "path": ""}
+        why = f"cannot write beside {out}: {err}"
+        return {"ok": False, "reason": why, "path": "", "numpy": {"ok": False, "reason": why}}
     os.close(fd)
+    numpy_found = ConversionCheck(False, "the ONNX export failed")
+    numpy_out = out.with_name(out.name + ".npz")  # numpy_cache_path's rule, for any ``out``
     try:
         try:
             export_onnx(policy, Path(tmp), digest)
+            numpy_found = _numpy_copy(policy, Path(tmp), numpy_out, digest)
             found = check_conversion(policy, OnnxForward(tmp))
             if found.ok:
                 os.replace(tmp, out)  # atomic: agents starting together never read half a file
         except Exception as err:  # the exporter or ORT refusing the graph: say why, in a line
-            text = str(err).strip().splitlines()
-            found = ConversionCheck(False, f"{type(err).__name__}: {text[0] if text else ''}")
+            found = ConversionCheck(False, _one_line(err))
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return {**asdict(found), "path": str(out) if found.ok else ""}
+    numpy_result = {**asdict(numpy_found), "path": str(numpy_out) if numpy_found.ok else ""}
+    return {**asdict(found), "path": str(out) if found.ok else "", "numpy": numpy_result}
+
+
+def _one_line(err: Exception) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[0] if text else ''}"
+
+
+def _numpy_copy(policy: LoadedPolicy, onnx_path: Path, out: Path, digest: str) -> ConversionCheck:
+    """Write the numpy form of the ONNX graph at ``onnx_path`` to ``out`` if it passes the same
+    check against the TorchScript file (it does not need ONNX Runtime)."""
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=out.parent)
+    os.close(fd)
+    try:
+        try:
+            meta = {SOURCE_KEY: digest, "numpy_graph_format": str(NUMPY_FORMAT)}
+            write_numpy_graph(onnx_path, tmp, meta)
+            found = check_conversion(policy, NumpyForward(tmp))
+            if found.ok:
+                os.replace(tmp, out)
+        except Exception as err:  # an op the numpy runtime does not run, say, in a line
+            found = ConversionCheck(False, _one_line(err))
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return found
 
 
 def main(argv: list[str] | None = None) -> int:
