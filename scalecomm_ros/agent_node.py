@@ -1034,7 +1034,8 @@ def build_arg_parser(prog: str | None = None, many: bool = False) -> argparse.Ar
         choices=RUNTIMES,
         default=None,
         help="how the policy file runs: torchscript, onnx (ONNX Runtime, a checked copy of the "
-        "file; no torch in the process) or auto (the faster as measured: onnx) (default: auto)",
+        "file; no torch in the process), numpy (that copy run by numpy alone: the lightest "
+        "process, a slower forward pass) or auto (the faster as measured: onnx) (default: auto)",
     )
     parser.add_argument(
         "--executor",

@@ -111,15 +111,17 @@ def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_pol
     assert [a["decisions"] for a in ros["agent_status"].values()] == [30] * 3
 
 
+@pytest.mark.parametrize("runtime", ["onnx", "numpy"])
 def test_lockstep_on_onnx_runtime_equals_both_twins_and_its_agents_import_no_torch(
-    ros_env, tmp_path, untrained_policy
+    ros_env, tmp_path, untrained_policy, runtime
 ):
-    ros, _ = _launch(ros_env, tmp_path, untrained_policy, "--runtime", "onnx", record=False)
+    """On ONNX Runtime, and on the same ONNX graph run by numpy alone."""
+    ros, _ = _launch(ros_env, tmp_path, untrained_policy, "--runtime", runtime, record=False)
     statuses = list(ros["agent_status"].values())
-    # Standalone agents (agent --id N), each its own process: on ONNX Runtime, torch never loaded.
-    assert [(a["runtime"], a["torch_imported"]) for a in statuses] == [("onnx", False)] * 3
+    # Standalone agents (agent --id N), each its own process: torch never loaded.
+    assert [(a["runtime"], a["torch_imported"]) for a in statuses] == [(runtime, False)] * 3
     assert all(a["forward_ms_p99"] is not None for a in statuses)
-    on_onnx = _in_process(untrained_policy, 30, runtime="onnx")
+    on_onnx = _in_process(untrained_policy, 30, runtime=runtime)
     on_torchscript = _in_process(untrained_policy, 30, runtime="torchscript")
     for key in KPI_KEYS:
         assert ros[key] == pytest.approx(on_onnx[key], abs=1e-4), key
