@@ -21,7 +21,7 @@ from policies.benchmarks import FIGURE_ENVS, FINAL_EVALS, PAPER, label
 from policies.learning_curves import read_csv
 from policies.methods import FIGURE_METHODS
 from sim_world.marl import benchmark
-from sim_world.stats import mean_ci
+from sim_world.stats import mean_ci, seeds_to_separate
 
 METHODS = FIGURE_METHODS
 
@@ -155,4 +155,30 @@ def table(runs: dict, envs=FIGURE_ENVS) -> str:
                 f"{PAPER.get(env, {}).get(base_method(method), '')} | {vs} | {reach} | "
                 f"{', '.join(f'{x:.1f}' for x in scores)} |"
             )
-    return "\n".join(lines) + "\n"
+    notes = [seeds_needed_note(env, runs[env]) for env in envs if env in runs]
+    return "\n".join(lines) + "\n" + "".join(f"\n- {n}" for n in notes if n) + "\n"
+
+
+SEPARATE = 0.10
+"""The difference the seeds-needed note asks about: 10 % of a panel's mean final score."""
+
+
+def seeds_needed_note(env: str, panel: dict) -> str:
+    """How many seeds per method this panel needs for 95 % intervals that separate two methods
+    10 % apart, at its seed-to-seed spread (the per-method sds pooled); '' without any method
+    of two seeds or more."""
+    per_method = [final_scores(h, env) for h in panel.values()]
+    variances = [np.var(s, ddof=1) for s in per_method if len(s) > 1]
+    if not variances:
+        return ""
+    sd = float(np.sqrt(np.mean(variances)))
+    everything = [x for s in per_method for x in s]
+    difference = SEPARATE * abs(float(np.mean(everything)))
+    n = seeds_to_separate(sd, difference)
+    have = min(len(s) for s in per_method)
+    need = "more than 1,000" if n is None else str(n)
+    return (
+        f"{env}: {need} seeds per method separate two methods 10 % apart "
+        f"({difference:.1f}, 10 % of the panel's mean) at its seed sd {sd:.1f} "
+        f"(pooled over {len(variances)} methods); the fewest any method has here: {have}"
+    )

@@ -49,3 +49,18 @@ def paired_difference(a, b, level: float = 0.95) -> tuple[float, float, float]:
     diff = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
     mean, half = mean_ci(diff, level)
     return mean, mean - half, mean + half
+
+
+def seeds_to_separate(
+    sd: float, difference: float, level: float = 0.95, most: int = 1000
+) -> int | None:
+    """Fewest seeds per method at which two methods ``difference`` apart, each with seed-to-seed
+    spread ``sd``, get confidence intervals that do not overlap: the smallest n >= 2 with
+    ``2 t(n - 1) sd / sqrt(n) < |difference|``. None when even ``most`` seeds would not, or
+    when the spread is unknown (nan: fewer than two seeds); 2 when the seeds do not spread."""
+    if math.isnan(sd) or math.isnan(difference) or difference == 0:
+        return None
+    for n in range(2, most + 1):
+        if 2 * stats.t.ppf(0.5 + level / 2, n - 1) * sd / math.sqrt(n) < abs(difference):
+            return n
+    return None

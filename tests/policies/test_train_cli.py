@@ -110,6 +110,12 @@ def test_figure_and_table_from_runs(tmp_path, capsys):
         "| tj-easy (success rate (%)) | no communication | 3 | 83.0 ± 0.0 |  | n/a | 20, 20, 20 |"
         in text
     )
+    # the seeds-needed note: seed sds 1.0 and 0.65 pooled, 10 % of the panel's mean is 20.6
+    assert (
+        "- find-goal: 2 seeds per method separate two methods 10 % apart (20.6, 10 % of the "
+        "panel's mean) at its seed sd 0.8 (pooled over 2 methods); the fewest any method has "
+        "here: 3" in text
+    )
     png = tmp_path / "fig.png"
     assert figure_main(["--runs", str(tmp_path), "--out", str(png)]) == 0
     assert png.stat().st_size > 10_000

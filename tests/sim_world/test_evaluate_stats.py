@@ -23,3 +23,17 @@ def test_sds_are_sample_sds_and_one_value_has_no_spread():
     assert mean == 4.0 and math.isnan(sd)
     assert math.isnan(mean_ci([4.0])[1])
     assert all(math.isnan(x) for x in mean_sd([]))
+
+
+def test_seeds_to_separate_is_the_fewest_seeds_whose_intervals_do_not_overlap():
+    from scipy import stats
+
+    from sim_world.stats import seeds_to_separate
+
+    n = seeds_to_separate(sd=10.0, difference=10.0)
+    half = lambda k: stats.t.ppf(0.975, k - 1) * 10.0 / math.sqrt(k)  # noqa: E731
+    assert 2 * half(n) < 10.0 <= 2 * half(n - 1)  # n separates, n - 1 does not
+    assert n == 18
+    assert seeds_to_separate(sd=0.0, difference=1.0) == 2
+    assert seeds_to_separate(sd=float("nan"), difference=1.0) is None
+    assert seeds_to_separate(sd=100.0, difference=0.1) is None  # past 1,000 seeds
