@@ -97,6 +97,31 @@ def agent_node_name(ids: Sequence[int]) -> str:
     return f"agent_{ids[0]}" if len(ids) == 1 else f"agent_host_{ids[0]}_{ids[-1]}"
 
 
+class RecentlySent:
+    """The keys of the last ``size`` latent messages a host sent, for telling its own broadcasts
+    (which DDS hands back to it) from forgeries that claim its robots.
+
+    A set with first-in first-out eviction: a lookup per returning message is O(1). (A deque's
+    ``in`` scanned all 8 x robots entries for each of the 64 that return per step at 64 robots a
+    host, and under load a host that read its own echoes more than 8 steps late counted them as
+    forged: 552 in one 128-robot run.)"""
+
+    def __init__(self, size: int):
+        self.size = max(int(size), 1)
+        self._keys: dict = {}
+
+    def add(self, key) -> None:
+        self._keys[key] = None
+        if len(self._keys) > self.size:
+            del self._keys[next(iter(self._keys))]
+
+    def __contains__(self, key) -> bool:
+        return key in self._keys
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+
 class AgentExit(Exception):
     """Stop the process with ``code`` and one ``error:`` line."""
 
@@ -437,7 +462,7 @@ class AgentHost(Node):
         qos = latent_qos(self.num_robots)
         self.inbox = PeerInbox(self.num_robots, self.policy.message_dim)
         self.sender_last = [(-1, -1)] * self.num_robots
-        self.recent_sent: deque = deque(maxlen=8 * len(self.robots))
+        self.recent_sent = RecentlySent(32 * len(self.robots))
         self.latent_pub = self.create_publisher(LatentMessage, LATENT_TOPIC, qos)
         # The inputs anyone on the domain can flood (scalecomm_ros.flood_gate).
         self.gate = FloodGate(self, self._drops_total, self.params["mode"] == "realtime")
@@ -854,7 +879,7 @@ class AgentHost(Node):
             if len(latent):
                 out.latent = float_array(latent)
             out.auth = list(self.signer.tag(fleet_key.latent_content(out, self.session, owner)))
-            self.recent_sent.append(
+            self.recent_sent.add(
                 (robot.id, int(out.episode), int(out.step), bytes(out.latent), out.prototype_id)
             )
             self.latent_pub.publish(out)

@@ -395,3 +395,41 @@ def test_a_hosts_statuses_share_one_forward_pass_summary_a_second(nodes):
     host._forward_stats = (host._forward_stats[0] - 1.0, host._forward_stats[1])  # a second on
     assert host.status_of(host.robots[0])["forward_ms_p99"] > statuses[0]["forward_ms_p99"]
     assert median_and_p99([]) == (None, None)
+
+
+def test_a_hosts_own_broadcasts_are_known_however_late_they_return_and_forgeries_are_not(nodes):
+    """DDS hands a host its own latent broadcasts back. They are recognised for the last 32
+    steps of its robots' sends (the former 8 steps counted late echoes under load as forged
+    'own_agent_id' drops); a message that claims one of its robots with content it never sent
+    is still dropped as that."""
+    from scalecomm_msgs.msg import LatentMessage
+
+    from scalecomm_ros.agent_node import RecentlySent
+
+    recent = RecentlySent(3)
+    for key in "abcd":
+        recent.add(key)
+    assert "a" not in recent and all(k in recent for k in "bcd") and len(recent) == 3
+
+    host, _ = nodes
+    robot = next(iter(host.robots))
+
+    def echo(step: int, latent=()) -> LatentMessage:
+        msg = LatentMessage()
+        msg.agent_id, msg.episode, msg.step, msg.prototype_id = robot, 0, step, 0
+        msg.latent = list(latent)
+        return msg
+
+    def own_drops() -> int:
+        return sum(r.drops.counts.get("own_agent_id", 0) for r in host.robots.values())
+
+    steps = 16 * len(host.robots)  # twice what the former window held, half of today's
+    sent = [echo(step, [float(step), 0.0]) for step in range(steps)]
+    for msg in sent:
+        host.recent_sent.add((robot, 0, int(msg.step), bytes(msg.latent), int(msg.prototype_id)))
+    before = own_drops()
+    for msg in sent:  # every send comes back, the first one ``steps`` sends late
+        host.on_latent(msg)
+    assert own_drops() == before
+    host.on_latent(echo(3, [9.0, 9.0]))  # robot's id, a step it sent, content it never sent
+    assert own_drops() == before + 1
