@@ -108,11 +108,16 @@ def main() -> int:
         "obs": node.create_publisher(Observation, "/amr_0/observation", RELIABLE),
         "action": node.create_publisher(Action, "/amr_0/action", RELIABLE),
     }
-    deadline = time.monotonic() + 60
+    # How soon the sim is STALE_BY steps along is the free CPU's (a loaded machine took more
+    # than a minute); without it the stale messages' step numbers would be negative.
+    deadline = time.monotonic() + 120
     while (latest.get("step", 0) < STALE_BY or "layout" not in latest) and (
         time.monotonic() < deadline
     ):
         rclpy.spin_once(node, timeout_sec=0.1)
+    if latest.get("step", 0) < STALE_BY or "layout" not in latest:
+        print(f"the sim was not {STALE_BY} steps along within 120 s", file=sys.stderr)
+        return 1
     while any(p.get_subscription_count() == 0 for p in pubs.values()):
         rclpy.spin_once(node, timeout_sec=0.1)
     step = latest["step"]
