@@ -65,6 +65,19 @@ class TorchScriptForward:
         return tuple(t.numpy() for t in out)
 
 
+def graph_feed(inputs, obs, robots, peer_messages, peer_mask, states) -> dict[str, np.ndarray]:
+    """The ONNX graph's inputs by name, in its types: only those in ``inputs`` (the exporter
+    drops what a graph does not read, e.g. the robot ids of a shared network)."""
+    feed = {
+        "obs": lambda: np.ascontiguousarray(obs, dtype=np.float32),
+        "agent": lambda: np.ascontiguousarray(robots, dtype=np.int64),
+        "peer_messages": lambda: np.ascontiguousarray(peer_messages, dtype=np.float32),
+        "peer_mask": lambda: np.ascontiguousarray(peer_mask, dtype=bool),
+        "state": lambda: np.ascontiguousarray(states, dtype=np.float32),
+    }
+    return {name: feed[name]() for name in inputs}
+
+
 class OnnxForward:
     """An ONNX Runtime session of a policy's ONNX copy on numpy arrays."""
 
@@ -86,14 +99,8 @@ class OnnxForward:
 
     def __call__(self, obs, robots, peer_messages, peer_mask, states) -> tuple[np.ndarray, ...]:
         """(logits, message, symbol, state) of B robots."""
-        feed = {
-            "obs": np.ascontiguousarray(obs, dtype=np.float32),
-            "agent": np.ascontiguousarray(robots, dtype=np.int64),
-            "peer_messages": np.ascontiguousarray(peer_messages, dtype=np.float32),
-            "peer_mask": np.ascontiguousarray(peer_mask, dtype=bool),
-            "state": np.ascontiguousarray(states, dtype=np.float32),
-        }
-        return tuple(self.session.run(None, {name: feed[name] for name in self.inputs}))
+        feed = graph_feed(self.inputs, obs, robots, peer_messages, peer_mask, states)
+        return tuple(self.session.run(None, feed))
 
 
 class NumpyForward:
@@ -113,14 +120,8 @@ class NumpyForward:
 
     def __call__(self, obs, robots, peer_messages, peer_mask, states) -> tuple[np.ndarray, ...]:
         """(logits, message, symbol, state) of B robots."""
-        feed = {
-            "obs": np.ascontiguousarray(obs, dtype=np.float32),
-            "agent": np.ascontiguousarray(robots, dtype=np.int64),
-            "peer_messages": np.ascontiguousarray(peer_messages, dtype=np.float32),
-            "peer_mask": np.ascontiguousarray(peer_mask, dtype=bool),
-            "state": np.ascontiguousarray(states, dtype=np.float32),
-        }
-        return tuple(self.graph.run({name: feed[name] for name in self.inputs}))
+        feed = graph_feed(self.inputs, obs, robots, peer_messages, peer_mask, states)
+        return tuple(self.graph.run(feed))
 
 
 def numpy_cache_path(policy_path: str | Path, digest: str) -> Path:

@@ -128,20 +128,23 @@ def test_an_unknown_runtime_name_is_refused_in_one_line(tmp_path):
         PolicyRuntime.load(_untrained(tmp_path), LAYOUT, runtime="tensorrt")
 
 
-def test_the_onnx_path_imports_no_torch(tmp_path):
+@pytest.mark.parametrize(("runtime", "onnxruntime"), [("onnx", "True"), ("numpy", "False")])
+def test_the_onnx_and_numpy_paths_import_no_torch(tmp_path, runtime, onnxruntime):
+    """An agent process on ONNX Runtime never imports torch; on numpy, not onnxruntime either."""
     path = _untrained(tmp_path)
-    assert onnx_export.convert(path)["ok"]
+    result = onnx_export.convert(path)
+    assert result["ok"] and result["numpy"]["ok"]
     code = (
         "import sys\n"
         "import scalecomm_ros.agent_node\n"
         "from policies.runtime import PolicyRuntime\n"
         "from sim_world import Warehouse, WarehouseConfig\n"
         "layout = Warehouse(WarehouseConfig()).obs_layout\n"
-        f"runtime = PolicyRuntime.load({str(path)!r}, layout, runtime='onnx')\n"
-        "print(runtime.runtime, 'torch' in sys.modules)\n"
+        f"runtime = PolicyRuntime.load({str(path)!r}, layout, runtime={runtime!r})\n"
+        "print(runtime.runtime, 'torch' in sys.modules, 'onnxruntime' in sys.modules)\n"
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert run.stdout.split() == ["onnx", "False"], run.stderr
+    assert run.stdout.split() == [runtime, "False", onnxruntime], run.stderr
 
 
 # ---------------------------------------------------------------- the numpy runtime
@@ -222,22 +225,6 @@ def test_a_numpy_copy_of_an_older_file_or_a_corrupt_one_is_never_run(tmp_path):
     cache.write_bytes(b"not a zip")
     forward, why = inference.numpy_forward(read_policy_file(path, LAYOUT))
     assert why == "" and forward.metadata[SOURCE_KEY] == file_digest(path)  # converted again
-
-
-def test_the_numpy_path_imports_neither_torch_nor_onnxruntime(tmp_path):
-    path = _untrained(tmp_path)
-    assert onnx_export.convert(path)["numpy"]["ok"]
-    code = (
-        "import sys\n"
-        "import scalecomm_ros.agent_node\n"
-        "from policies.runtime import PolicyRuntime\n"
-        "from sim_world import Warehouse, WarehouseConfig\n"
-        "layout = Warehouse(WarehouseConfig()).obs_layout\n"
-        f"runtime = PolicyRuntime.load({str(path)!r}, layout, runtime='numpy')\n"
-        "print(runtime.runtime, 'torch' in sys.modules, 'onnxruntime' in sys.modules)\n"
-    )
-    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert run.stdout.split() == ["numpy", "False", "False"], run.stderr
 
 
 _ELEMENTWISE = [
