@@ -1,13 +1,13 @@
 """Where an agent's decision time goes, piece by piece, without ROS's executor around it.
 
     python bench/decision_profile.py [--layout small] [--repeats 2000] [--batch 1]
-        [--runtimes torchscript onnx] [--cadence-calls 400]
+        [--runtimes torchscript onnx numpy] [--cadence-calls 400]
 
 The agent node's path from an accepted observation to its published action (``try_act`` ->
 ``_decide`` -> ``_publish_decision``), each piece timed alone in this process on the shipped
 policy of the layout: the peers' messages from the inbox, the observation arrays out of the
 message, the forward pass on each runtime (:mod:`policies.inference`: TorchScript, ONNX
-Runtime), building and signing the latent message and the action.
+Runtime, numpy), building and signing the latent message and the action.
 What the sum leaves of the measured decision latency (``bench/ros_loop.py``) is rclpy: the
 executor's dispatch and ``publish`` into DDS, which this script times with a publisher on a
 local ROS domain with no readers. The forward pass is timed twice per runtime: back to back, and
@@ -110,9 +110,9 @@ def parse_args(argv) -> argparse.Namespace:
     args = parser.parse_args(argv)
     if args.repeats < 1 or args.batch < 1 or args.cadence_calls < 1:
         parser.error("--repeats, --batch and --cadence-calls must be at least 1")
-    bad = [r for r in args.runtimes if r not in ("torchscript", "onnx")]
+    bad = [r for r in args.runtimes if r not in ("torchscript", "onnx", "numpy")]
     if bad or "torchscript" not in args.runtimes:
-        parser.error("--runtimes: torchscript (the reference) and optionally onnx")
+        parser.error("--runtimes: torchscript (the reference) and optionally onnx, numpy")
     return args
 
 
