@@ -42,7 +42,7 @@ setup(
     package_data={
         "sim_world": ["scenarios/*.yaml"],
         "policies": ["default_policy/*.pt"],
-        "scalecomm_ros": ["dashboard_page/*", "dds_profiles/*.xml"],  # served / read as they are
+        "scalecomm_ros": ["dashboard_page/*"],  # the dashboard's page: served as it is
     },
     data_files=[
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),

@@ -73,7 +73,6 @@ from scalecomm_ros.common import (
     spin_until_shutdown,
 )
 from scalecomm_ros.diagnostics import ERROR, RECENT_S, WARN, Diagnostics, Recent, counter_problems
-from scalecomm_ros.domain import use_agent_dds_profile
 from scalecomm_ros.fleet import own_identity
 from scalecomm_ros.flood_gate import FloodGate
 from scalecomm_ros.help_format import DefaultsHelpFormatter
@@ -464,7 +463,6 @@ class AgentHost(Node):
         self.inbox = PeerInbox(self.num_robots, self.policy.message_dim)
         self.sender_last = [(-1, -1)] * self.num_robots
         self.recent_sent = RecentlySent(32 * len(self.robots))
-        self.own_echoes = 0  # our own broadcasts DDS handed back to us
         self.latent_pub = self.create_publisher(LatentMessage, LATENT_TOPIC, qos)
         # The inputs anyone on the domain can flood (scalecomm_ros.flood_gate).
         self.gate = FloodGate(self, self._drops_total, self.params["mode"] == "realtime")
@@ -599,8 +597,6 @@ class AgentHost(Node):
             key = (sender, int(msg.episode), int(msg.step), bytes(msg.latent), msg.prototype_id)
             if key not in self.recent_sent:  # our own broadcasts come back; anything else is forged
                 self.drop(self.robots[sender], "own_agent_id", f"a message claims amr_{sender}")
-            else:  # none with the agents' DDS profile (scalecomm_ros.domain)
-                self.own_echoes += 1
             return
         reason = self._latent_problem(msg, sender)
         if reason:
@@ -908,7 +904,6 @@ class AgentHost(Node):
         status["injected_losses"] = getattr(self, "injected_losses", 0)
         gate = getattr(self, "gate", None)
         status["inputs"] = gate.mode if gate is not None else "events"  # polled under a flood
-        status["own_echoes"] = getattr(self, "own_echoes", 0)
         return status
 
     def publish_status(self, robot: Robot) -> None:
@@ -1116,7 +1111,6 @@ def run_agents(ids: list[int], args, ros_args: list[str]) -> int:
         print(f"error: {message}", file=sys.stderr)
         return code
 
-    use_agent_dds_profile()  # before rclpy.init: its DDS participant never reads its own writes
     try:
         return run_node(lambda: AgentHost(ids, _overrides(args), signer), serve, ros_args)
     except (ValueError, PolicyError, AgentExit) as err:  # ValueError: a bad --ros-args part

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import socket
-from pathlib import Path
 
 PORT_BASE = 32768
 DISCOVERY_RANGES = ("LOCALHOST", "SUBNET", "SYSTEM_DEFAULT", "OFF")
@@ -60,22 +59,3 @@ def ros_environment(
     else:
         env.pop("ROS_STATIC_PEERS", None)
     return env
-
-
-AGENT_DDS_PROFILE = Path(__file__).resolve().parent / "dds_profiles" / "agent.xml"
-"""Fast DDS's participant profile for agent processes (see the file): own writers unmatched."""
-PROFILES_VARIABLE = "FASTRTPS_DEFAULT_PROFILES_FILE"
-"""Where Fast DDS reads its default profiles from, when the first participant is created."""
-
-
-def use_agent_dds_profile(env: dict | None = None) -> bool:
-    """Give this process's DDS participant :data:`AGENT_DDS_PROFILE`, before ``rclpy.init``;
-    False (nothing changed) when the user set a profiles file of their own, or another RMW
-    than Fast DDS, or the packaged file is missing (an agent then reads its own broadcasts back
-    and tells them apart, as it always could)."""
-    env = os.environ if env is None else env
-    rmw = env.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
-    if env.get(PROFILES_VARIABLE) or rmw != "rmw_fastrtps_cpp" or not AGENT_DDS_PROFILE.is_file():
-        return False
-    env[PROFILES_VARIABLE] = str(AGENT_DDS_PROFILE)
-    return True

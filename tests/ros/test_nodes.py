@@ -109,8 +109,6 @@ def test_lockstep_ros_run_equals_in_process_run(ros_env, tmp_path, untrained_pol
     assert "| /scalecomm/latent |" in stdout and "raw LaserScan" in stdout
     # The report holds each agent's status at the end, not the last one that happened to come.
     assert [a["decisions"] for a in ros["agent_status"].values()] == [30] * 3
-    # The agents' DDS profile: DDS never handed an agent its own 30 broadcasts back.
-    assert [a["own_echoes"] for a in ros["agent_status"].values()] == [0] * 3
 
 
 @pytest.mark.parametrize("runtime", ["onnx", "numpy"])
