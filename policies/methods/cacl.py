@@ -15,9 +15,10 @@ it trains only the anchor's own parameters. ``cacl-shared`` is the same method o
 shared by all agents (named so, because sharing hands CACL the symmetry it sets out to learn).
 
 CACL has no public code; the details below are our choices, the same for every variant: window 2
-steps; the SupCon batch is the auxiliary window of the rollout (``TrainConfig.aux_steps`` x
-``aux_copies``, all agents); message = MLP ``z -> 32 -> d`` of the encoder's features (CACL:
-a communication head on the encoded observation; the loss trains the message head, not the
+steps; the SupCon batch is 8 copies x 8 consecutive steps (all agents) drawn at random from the
+auxiliary window of the rollout (``TrainConfig.aux_steps`` x ``aux_copies``), the former grid
+trainer's batch; message = MLP ``z -> 32 -> d`` of the encoder's features (CACL: a communication
+head on the encoded observation; the loss trains the message head, not the
 encoder: the features are read detached); weight kappa = 0.5 (CACL); the message is sent as
 the unit vector, detached from the RL loss. ``cacl-dial`` sends the same logits through the
 DIAL channel instead (bits at execution) and keeps them attached.
@@ -46,6 +47,13 @@ class CACLConfig:
     paper's window w is not given)."""
     coef: float = 0.5
     """kappa, weight of the CACL loss (CACL's workshop version, Table 1: 0.5)."""
+    chunks: int = 8
+    """Copies of the auxiliary window whose messages form the SupCon batch (distinct copies:
+    no message appears twice). The loss is quadratic in its rows: the whole window of 32 steps
+    x 16 copies x 10 agents made every minibatch's loss a 5,120 x 5,120 matrix, and CACL's
+    update 10-40x the other methods'; 8 x 8 is the former grid trainer's batch."""
+    chunk_steps: int = 8
+    """Consecutive steps of each of those copies (all their agents)."""
 
 
 def window_supcon(
@@ -92,19 +100,33 @@ class CACL(CommMethod):
     def transmit(self, u: Tensor, noise: Tensor | None, execute: bool) -> Tensor:
         return F.normalize(u, dim=-1)
 
+    def supcon_rows(self, window: tuple[int, int]) -> tuple[Tensor, Tensor]:
+        """Indices (steps (l, 1), copies (1, c)) of the SupCon batch in a window of (L, C):
+        ``chunk_steps`` consecutive steps of ``chunks`` distinct copies, at random."""
+        L, C = window
+        steps, copies = min(self.own.chunk_steps, L), min(self.own.chunks, C)
+        start = int(torch.randint(0, L - steps + 1, ()))
+        return (
+            torch.arange(start, start + steps)[:, None],
+            torch.randperm(C)[:copies][None, :],
+        )
+
     def aux_loss(self, batch: AuxBatch) -> tuple[Tensor, dict[str, float]]:
-        L, C, N = batch.present.shape
-        present = batch.present.reshape(-1)
+        pick = self.supcon_rows(batch.present.shape[:2])
+        present_all = batch.present[pick]
+        L, C, N = present_all.shape
+        present = present_all.reshape(-1)
         if int(present.sum()) < 2:
             return batch.z.new_zeros(()), {"cacl": 0.0}
         # The loss trains the message head alone (CACL): this agent's messages recomputed from
         # the features detached; the other agents' messages as they sent them, detached too.
         own = batch.own[None, None, :, None]
-        mine = self.head(batch.z.detach()) if self.dial else batch.u  # u is that already
-        u = torch.where(own, mine, batch.u.detach())
+        sent_u = batch.u[pick]
+        mine = self.head(batch.z[pick].detach()) if self.dial else sent_u  # u is that already
+        u = torch.where(own, mine, sent_u.detach())
         m = F.normalize(u.reshape(L * C * N, -1)[present], dim=-1)
-        step = batch.step[:, :, None].expand(L, C, N).reshape(-1)[present]
-        episode = batch.episode[:, :, None].expand(L, C, N).reshape(-1)[present]
+        step = batch.step[pick][:, :, None].expand(L, C, N).reshape(-1)[present]
+        episode = batch.episode[pick][:, :, None].expand(L, C, N).reshape(-1)[present]
         anchor = batch.own[None, None, :].expand(L, C, N).reshape(-1)[present]
         if not anchor.any():
             return batch.z.new_zeros(()), {"cacl": 0.0}

@@ -196,6 +196,34 @@ def test_cacl_is_decentralised_one_network_per_agent_sharing_no_gradient():
     assert all(p.grad is None or p.grad.abs().sum() == 0 for p in heads[1].parameters())
 
 
+@pytest.mark.parametrize("name", ["cacl", "cacl-dial", "cacl-shared"])
+def test_cacl_supcon_batch_is_bounded_consecutive_steps_of_distinct_copies(name, monkeypatch):
+    """The SupCon loss is quadratic in its rows: from a 32 x 16 window it sees 8 consecutive
+    steps of 8 distinct copies (the former grid trainer's batch), every agent of them, not the
+    whole window (5,120 rows at 10 agents)."""
+    import policies.methods.cacl as cacl
+
+    seen = []
+
+    def spy(m, step, episode, anchor, window, tau):
+        seen.append((m.shape[0], step.clone(), episode.clone()))
+        return window_supcon(m, step, episode, anchor, window, tau)
+
+    monkeypatch.setattr(cacl, "window_supcon", spy)
+    policy = _grid(name)
+    batch = _aux_batch(policy, L=32, C=16)
+    batch.present[:] = True
+    batch.episode = torch.arange(16).expand(32, 16).clone()  # one episode per copy
+    for _ in range(5):
+        loss, _ = policy.methods[0].aux_loss(batch)
+        assert torch.isfinite(loss) and loss.item() != 0.0
+    for rows, step, episode in seen:
+        assert rows == 8 * 8 * policy.num_agents
+        assert int(step.max() - step.min()) == 7  # consecutive steps
+        assert episode.unique().numel() == 8  # distinct copies
+    assert len({int(step.min()) for _, step, _ in seen}) > 1  # the window moves
+
+
 def test_per_agent_rows_run_their_own_network():
     policy = _grid("cacl", env="tj-easy")
     obs = torch.rand(5, policy.spec.obs_dim)
