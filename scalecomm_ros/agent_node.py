@@ -68,6 +68,7 @@ from scalecomm_ros.common import (
     median_and_p99,
     parse_layout_message,
     parse_own_args,
+    release_executor,
     robot_topics,
     run_node,
     spin_until_shutdown,
@@ -1096,11 +1097,14 @@ def run_agents(ids: list[int], args, ros_args: list[str]) -> int:
     def serve(host: AgentHost) -> int:
         executor = make_executor(args.executor)
         executor.add_node(host)
-        spin_until_shutdown(
-            executor,
-            done=lambda: host.exit_error is not None,
-            on_error=lambda text: host.drop(None, "executor_error", text),
-        )
+        try:
+            spin_until_shutdown(
+                executor,
+                done=lambda: host.exit_error is not None,
+                on_error=lambda text: host.drop(None, "executor_error", text),
+            )
+        finally:
+            release_executor(executor)
         if host.exit_error is None:
             return 0
         # Said here, not raised: an exception raised after the context's shutdown would count

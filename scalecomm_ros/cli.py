@@ -82,9 +82,10 @@ def build_arg_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``scalecomm`` executable; returns the verb's exit code."""
-    from scalecomm_ros.common import watch_parent
+    from scalecomm_ros.common import dump_stacks_on_request, watch_parent
 
     watch_parent()  # started by a launcher: end with it, however it ends
+    dump_stacks_on_request()  # and say where it hangs when it does not end
     argv = list(sys.argv[1:] if argv is None else argv)
     args, rest = build_arg_parser().parse_known_args(argv)
     target, _help = VERBS[args.verb]

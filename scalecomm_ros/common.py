@@ -324,6 +324,13 @@ def make_executor(kind: str = "events", context=None) -> Executor:
     raise ValueError(f"executor must be one of {EXECUTORS}, got {kind!r}")
 
 
+def release_executor(executor) -> None:
+    """Take the executor's callbacks off its nodes' entities now, before the nodes are
+    destroyed: a definite order instead of whenever the executor object is collected."""
+    with teardown_deadline():
+        executor.shutdown(timeout_sec=1.0)
+
+
 # Consecutive failed spins after which the executor counts as broken, not merely unlucky.
 EXECUTOR_ERRORS_IN_A_ROW = 50
 
@@ -396,6 +403,32 @@ def init_ros(args=None, context=None) -> None:
         raise ValueError(_rcl_error_line(err)) from None
 
 
+# Seconds a node's teardown (destroy_node, rclpy's shutdown) may take before the process ends
+# itself. Below the launcher's 5 s between SIGINT and SIGTERM, so that a stalled teardown ends
+# here, with its stack, and not by SIGKILL.
+TEARDOWN_TIMEOUT_S = 4.0
+# The line faulthandler writes before the stacks when that deadline passes.
+TEARDOWN_STALL_MARK = re.compile(r"^Timeout \(\d+:\d\d:\d\d(\.\d+)?\)!$", re.MULTILINE)
+
+
+@contextmanager
+def teardown_deadline(timeout_s: float = TEARDOWN_TIMEOUT_S) -> Iterator[None]:
+    """End the process (exit 1, every thread's stack on stderr) if the block takes longer.
+
+    For the teardown of a node whose work is done. CI saw an agent stuck for good inside
+    rclpy's ``Node.destroy_node`` (rcl_node_fini, the DDS participant's deletion), about once in
+    50 runs under load, deaf to SIGINT and SIGTERM, ended only by SIGKILL. The watchdog is
+    faulthandler's C thread: it fires while the stuck call holds the GIL. The launcher tells
+    this end (``TEARDOWN_STALL_MARK`` in the log) from a failure."""
+    import faulthandler
+
+    faulthandler.dump_traceback_later(timeout_s, exit=True)
+    try:
+        yield
+    finally:
+        faulthandler.cancel_dump_traceback_later()
+
+
 def run_node(make_node: Callable, run: Callable, args: list[str] | None = None) -> int:
     """The ros2/demos main() around one node: ``rclpy.init`` on our command line (a bad
     ``--ros-args`` is a one-line ValueError, before anything starts), the node ``make_node()``
@@ -414,9 +447,10 @@ def run_node(make_node: Callable, run: Callable, args: list[str] | None = None) 
             node = make_node()
             code = run(node)
     finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+        with teardown_deadline():
+            if node is not None:
+                node.destroy_node()
+            rclpy.try_shutdown()
     if node is None:
         return 2
     return getattr(node, "exit_code", 0) if code is None else code
@@ -431,7 +465,10 @@ def spin_node(
     def spin(node) -> None:
         spinner = make_executor(executor)
         spinner.add_node(node)
-        spin_until_shutdown(spinner, on_error=_executor_error_sink(node))
+        try:
+            spin_until_shutdown(spinner, on_error=_executor_error_sink(node))
+        finally:
+            release_executor(spinner)
 
     return run_node(node_factory, spin, args)
 
@@ -442,6 +479,20 @@ def _executor_error_sink(node):
     if drops is None:
         return lambda text: node.get_logger().error(f"executor error (event lost): {text}")
     return lambda text: drops.drop("executor_error", text)
+
+
+# The signal on which a process of ours writes every thread's Python stack to stderr (its log,
+# under the launcher): how a child that does not end on SIGINT and SIGTERM says where it is.
+STACK_DUMP_SIGNAL = "SIGUSR1"
+
+
+def dump_stacks_on_request() -> None:
+    """Write every thread's stack to stderr on ``STACK_DUMP_SIGNAL`` (faulthandler's handler is
+    C: it answers while the main thread is stuck inside rcl or DDS holding the GIL)."""
+    import faulthandler
+    import signal
+
+    faulthandler.register(getattr(signal, STACK_DUMP_SIGNAL), all_threads=True)
 
 
 def watch_parent() -> None:

@@ -12,8 +12,10 @@ run's progress from ``sim/kpi``; tears everything down at the end, on Ctrl-C or 
 then SIGTERM, then SIGKILL, each by PID). Its children also end when the launcher itself dies,
 SIGKILL included (they watch it: PR_SET_PDEATHSIG). Prints the KPIs and, when recording, the
 per-topic bandwidth table. Exit code 0 when every process ended well, 1 when one failed, 2 for
-bad arguments, 130 after Ctrl-C, 143 after SIGTERM. Logs go to a temporary folder that is
-removed after a good run (``--log-dir`` keeps them).
+bad arguments, 130 after Ctrl-C, 143 after SIGTERM. A child whose teardown stalls in rclpy/DDS
+after its work is done ends itself (its stack in its log): a warning, not a failure; a child
+that needs SIGKILL is a failure, reported with the stack it was asked for first. Logs go to a
+temporary folder that is removed after a good run (``--log-dir`` keeps them).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from pathlib import Path
 from rclpy.executors import ExternalShutdownException
 
 from policies.inference import RUNTIMES
+from scalecomm_ros.common import STACK_DUMP_SIGNAL, TEARDOWN_STALL_MARK, TEARDOWN_TIMEOUT_S
 from scalecomm_ros.domain import DISCOVERY_RANGES, reserve_domain_id, ros_environment
 from scalecomm_ros.help_format import DefaultsHelpFormatter
 from sim_world.arguments import number
@@ -84,6 +87,12 @@ class ProcessGroup:
             alive = [c for c in children if c.proc.poll() is None]
             if not alive:
                 break
+            if sig == signal.SIGKILL:
+                # Last words first: the stacks of a child that ignored SIGINT and SIGTERM go
+                # to its log (scalecomm_ros.common.dump_stacks_on_request), then SIGKILL.
+                for c in alive:
+                    c.proc.send_signal(getattr(signal, STACK_DUMP_SIGNAL))
+                time.sleep(0.5)
             for c in alive:
                 c.stopped_by_us = True
                 c.proc.send_signal(sig)
@@ -94,15 +103,27 @@ class ProcessGroup:
             c.returncode = c.proc.wait()
 
     def failed(self) -> list[Child]:
-        """Children that exited on their own with an error, or needed more than SIGINT."""
+        """Children that exited on their own with an error, or needed SIGKILL."""
         bad = []
         for c in self.children:
             rc = c.proc.poll()
-            if rc is None:
+            if rc is None or c in self.stalled():
                 continue
             if rc not in (0, -signal.SIGINT, 130) or (c.stopped_by_us and rc == -signal.SIGKILL):
                 bad.append(c)
         return bad
+
+    def stalled(self) -> list[Child]:
+        """Children we stopped whose teardown stalled and which then ended themselves
+        (scalecomm_ros.common.teardown_deadline): their work was done, so a warning, not a
+        failure."""
+        return [
+            c
+            for c in self.children
+            if c.stopped_by_us
+            and c.proc.poll() == 1
+            and TEARDOWN_STALL_MARK.search(c.log.read_text(errors="replace"))
+        ]
 
 
 def build_arg_parser(prog: str | None = None) -> argparse.ArgumentParser:
@@ -547,14 +568,38 @@ def _stop_all(group: ProcessGroup, progress) -> None:
             signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
+def _how_it_ended(child: Child) -> str:
+    if child.stopped_by_us and child.returncode == -signal.SIGKILL:
+        return "ended on neither SIGINT nor SIGTERM, killed"
+    return f"exit {child.returncode}"
+
+
+def _last_words(log: str, lines: int = 5) -> list[str]:
+    """The log's last ``lines``, and before them the stack dump the child wrote when asked
+    (``Thread 0x... (most recent call first):``), where it was stuck."""
+    text = log.splitlines(keepends=True)
+    dump = next((i for i, line in enumerate(text) if line.startswith(STACK_DUMP_HEADS)), None)
+    if dump is None:
+        return text[-lines:]
+    return text[min(dump, max(len(text) - lines, 0)) :]
+
+
+# How faulthandler starts the stack of each thread.
+STACK_DUMP_HEADS = ("Thread 0x", "Current thread 0x")
+
+
 def _finish(group, last, args, interrupted, log_dir: Path, keep_logs: bool, extra: dict) -> int:
-    failed = group.failed()
-    for c in failed:
+    for c in group.stalled():
         print(
-            f"launch: {c.name} failed (exit {c.returncode}); last lines of {c.log}:",
+            f"launch: warning: {c.name}'s teardown stalled after its work was done (more than "
+            f"{TEARDOWN_TIMEOUT_S:g} s in rclpy/DDS); it ended itself; where, from {c.log}:",
             file=sys.stderr,
         )
-        print("".join(c.log.read_text().splitlines(keepends=True)[-5:]), file=sys.stderr)
+        print("".join(_last_words(c.log.read_text())), file=sys.stderr)
+    failed = group.failed()
+    for c in failed:
+        print(f"launch: {c.name} failed ({_how_it_ended(c)}); {c.log}:", file=sys.stderr)
+        print("".join(_last_words(c.log.read_text())), file=sys.stderr)
     _report(last, args.record, args, interrupted, extra)
     code = interrupted or (1 if failed or last is None else 0)
     # The run's own key signs nothing once its processes are gone: never leave it on disk.
