@@ -126,6 +126,11 @@ def main(argv=None) -> int:
     parser.add_argument("--recurrent", action="store_true", help="also time a GRU policy")
     parser.add_argument("--old-tree", type=Path, help="checkout of the pre-merge revision")
     parser.add_argument("--pairs", type=int, default=2, help="new/old pairs with --old-tree")
+    parser.add_argument(
+        "--old-method",
+        help="the former trainer's method to pair with (default --method; e.g. cacl against "
+        "the new cacl-shared: the former CACL was one shared network)",
+    )
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)  # env method iterations
     args = parser.parse_args(argv)
@@ -133,7 +138,8 @@ def main(argv=None) -> int:
         env, method, iterations = args.child
         print(json.dumps(new_run(env, method, int(iterations))))
         return 0
-    out: dict = {"env": args.env, "method": args.method, "load": os.getloadavg()[0]}
+    out: dict = {"env": args.env, "method": args.method, "old_method": args.old_method,
+                 "load": os.getloadavg()[0]}  # fmt: skip
     new = new_run(args.env, args.method, args.iterations)
     out["new"] = new
     print(f"{args.env} {args.method}: {new['env_steps']} env steps per iteration, mean of "
@@ -153,7 +159,7 @@ def main(argv=None) -> int:
         ratios = []
         for _ in range(args.pairs):
             a = new_run_child(args.env, args.method, args.iterations)
-            b = old_run(args.old_tree, args.env, args.method, args.iterations)
+            b = old_run(args.old_tree, args.env, args.old_method or args.method, args.iterations)
             ratios.append(per_step(a) / per_step(b))
             print(f"  pair: new {per_step(a) * 1e3:.3f} ms CPU / env step, old "
                   f"{per_step(b) * 1e3:.3f} ms: ratio {ratios[-1]:.3f}", flush=True)  # fmt: skip
