@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import pytest
 
 pytestmark = pytest.mark.ros
@@ -106,41 +108,6 @@ def stuck_in_teardown():
 stuck_in_teardown()
 """
 
-
-def test_a_child_that_ignores_sigint_and_sigterm_is_killed_and_its_stack_reported(tmp_path):
-    """The launcher's last resort says where the child was stuck: its stacks, asked for before
-    SIGKILL, are in the failure report; a child that ended on SIGINT is not reported."""
-    import subprocess
-    import sys
-    import time
-
-    from scalecomm_ros.launcher import Child, ProcessGroup, _how_it_ended, _last_words
-
-    group = ProcessGroup(env={}, log_dir=tmp_path)
-    children = []
-    for name, code in (("stubborn", STUBBORN_CHILD), ("polite", "import time; time.sleep(60)")):
-        log = tmp_path / f"{name}.log"
-        with open(log, "w") as out:
-            proc = subprocess.Popen(
-                [sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT
-            )
-        children.append(Child(name, proc, log))
-    group.children.extend(children)
-    try:
-        deadline = time.monotonic() + 60
-        while "ready" not in children[0].log.read_text() and time.monotonic() < deadline:
-            time.sleep(0.05)
-        group.stop(children, grace_s=0.5)
-    finally:
-        for child in children:
-            if child.proc.poll() is None:
-                child.proc.kill()
-    assert [c.name for c in group.failed()] == ["stubborn"]
-    assert _how_it_ended(children[0]) == "ended on neither SIGINT nor SIGTERM, killed"
-    report = "".join(_last_words(children[0].log.read_text()))
-    assert "in stuck_in_teardown" in report
-
-
 STALLING_CHILD = """
 import signal, time
 from scalecomm_ros.common import teardown_deadline
@@ -156,49 +123,71 @@ def destroy_node():  # stuck, as rclpy's was inside rcl_node_fini
     while True:
         time.sleep(0.01)
 
-with teardown_deadline({timeout}):
+with teardown_deadline(0.5):
     destroy_node()
 """
+
+
+@contextmanager
+def _children(tmp_path, scripts: dict[str, str]):
+    """A launcher's ProcessGroup of Python children running ``scripts`` (name: code), each
+    logging to ``name.log``, once every one printed "ready"; killed at the end however it ends."""
+    import subprocess
+    import sys
+    import time
+
+    from scalecomm_ros.launcher import Child, ProcessGroup
+
+    group = ProcessGroup(env={}, log_dir=tmp_path)
+    try:
+        for name, code in scripts.items():
+            log = tmp_path / f"{name}.log"
+            with open(log, "w") as out:
+                proc = subprocess.Popen(
+                    [sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT
+                )
+            group.children.append(Child(name, proc, log))
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not all(
+            "ready" in c.log.read_text() for c in group.children
+        ):
+            time.sleep(0.05)
+        yield group
+    finally:
+        for child in group.children:
+            if child.proc.poll() is None:
+                child.proc.kill()
+
+
+def test_a_child_that_ignores_sigint_and_sigterm_is_killed_and_its_stack_reported(tmp_path):
+    """The launcher's last resort says where the child was stuck: its stacks, asked for before
+    SIGKILL, are in the failure report; a child that ended on SIGINT is not reported."""
+    from scalecomm_ros.launcher import _how_it_ended, _last_words
+
+    polite = "import time; print('ready', flush=True); time.sleep(60)"
+    with _children(tmp_path, {"stubborn": STUBBORN_CHILD, "polite": polite}) as group:
+        group.stop(group.children, grace_s=0.5)
+    stubborn = group.children[0]
+    assert [c.name for c in group.failed()] == ["stubborn"]
+    assert _how_it_ended(stubborn) == "ended on neither SIGINT nor SIGTERM, killed"
+    assert "in stuck_in_teardown" in "".join(_last_words(stubborn.log.read_text()))
 
 
 def test_a_stalled_teardown_ends_the_process_itself_and_is_a_warning_not_a_failure(tmp_path):
     """After SIGINT a node's teardown hangs: the deadline ends the process (exit 1, its stack in
     the log) before SIGTERM; the launcher counts that as a stall, not a failure. A child that
     exits 1 on its own, without the stall's mark, is still a failure."""
-    import subprocess
-    import sys
     import time
 
-    from scalecomm_ros.launcher import Child, ProcessGroup, _last_words
+    from scalecomm_ros.launcher import _last_words
 
-    group = ProcessGroup(env={}, log_dir=tmp_path)
-    scripts = {
-        "stalls": STALLING_CHILD.format(timeout=0.5),
-        "errs": "import sys, time; print('ready', flush=True); time.sleep(0.3); sys.exit(1)",
-    }
-    children = []
-    for name, code in scripts.items():
-        log = tmp_path / f"{name}.log"
-        with open(log, "w") as out:
-            proc = subprocess.Popen(
-                [sys.executable, "-c", code], stdout=out, stderr=subprocess.STDOUT
-            )
-        children.append(Child(name, proc, log))
-    group.children.extend(children)
-    try:
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline and not all(
-            "ready" in c.log.read_text() for c in children
-        ):
-            time.sleep(0.05)
+    errs = "import sys, time; print('ready', flush=True); time.sleep(0.3); sys.exit(1)"
+    with _children(tmp_path, {"stalls": STALLING_CHILD, "errs": errs}) as group:
         time.sleep(1.0)  # past the first, cancelled deadline
-        group.stop(children[:1], grace_s=20.0)
-        children[1].proc.wait(timeout=60)
-    finally:
-        for child in children:
-            if child.proc.poll() is None:
-                child.proc.kill()
-    assert children[0].returncode == 1
+        group.stop(group.children[:1], grace_s=20.0)
+        group.children[1].proc.wait(timeout=60)
+    stalls = group.children[0]
+    assert stalls.returncode == 1
     assert [c.name for c in group.stalled()] == ["stalls"]
     assert [c.name for c in group.failed()] == ["errs"]
-    assert "in destroy_node" in "".join(_last_words(children[0].log.read_text()))
+    assert "in destroy_node" in "".join(_last_words(stalls.log.read_text()))
