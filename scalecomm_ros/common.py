@@ -422,7 +422,11 @@ def teardown_deadline(timeout_s: float = TEARDOWN_TIMEOUT_S) -> Iterator[None]:
     this end (``TEARDOWN_STALL_MARK`` in the log) from a failure."""
     import faulthandler
 
-    faulthandler.dump_traceback_later(timeout_s, exit=True)
+    out = _fd_stream()
+    if out is None:
+        yield
+        return
+    faulthandler.dump_traceback_later(timeout_s, exit=True, file=out)
     try:
         yield
     finally:
@@ -492,7 +496,22 @@ def dump_stacks_on_request() -> None:
     import faulthandler
     import signal
 
-    faulthandler.register(getattr(signal, STACK_DUMP_SIGNAL), all_threads=True)
+    out = _fd_stream()
+    if out is not None:
+        faulthandler.register(getattr(signal, STACK_DUMP_SIGNAL), file=out, all_threads=True)
+
+
+def _fd_stream():
+    """Where faulthandler can write (it needs a file descriptor): stderr, the process's own
+    stderr when ``sys.stderr`` was replaced by one without (pytest's capture, an embedding
+    app), None when there is neither."""
+    for stream in (sys.stderr, sys.__stderr__):
+        try:
+            stream.fileno()
+        except (AttributeError, OSError, ValueError):  # io.UnsupportedOperation is an OSError
+            continue
+        return stream
+    return None
 
 
 def watch_parent() -> None:
