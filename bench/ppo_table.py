@@ -18,6 +18,10 @@ machine's cores (``--backend ray``, the default) or on a cluster (``--ray-addres
 ``--threads-per-run`` torch threads each (default 1); each run's output goes to ``log.txt`` in
 its run folder. Finally ``scalecomm eval --runs <runs> --out <runs>/table`` writes the table with
 the reference rows and the paired comparisons (``table.md``, ``table.json``, ``table.png``).
+Its "last-quarter gain" column says whether each row had converged: the relative gain of a line
+through the last quarter of each run's held-out deliveries (when the runs evaluated as they
+trained, ``--set eval_every=4 --set eval_episodes=20``; else their training episodes'), mean
+over seeds, "not flat" when a seed gained 1 % or more.
 """
 
 import os

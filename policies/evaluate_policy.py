@@ -28,7 +28,7 @@ from policies.checkpoint import load_trained
 from policies.data import world_fingerprint
 from policies.envs import env_spec
 from policies.evaluate import run_episodes as run_learned
-from policies.learning_curves import read_csv
+from policies.learning_curves import CONVERGED_GAIN, last_quarter_gain, read_csv
 from policies.runtime import PolicyRuntime
 from sim_world import WarehouseConfig
 from sim_world.evaluate import run_episodes
@@ -176,6 +176,23 @@ def evaluate_runs(
     return results
 
 
+def convergence(histories: dict[str, list[dict]]) -> dict:
+    """The runs' gain over their last quarter (mean over seeds, relative) in held-out deliveries
+    (``eval/deliveries``, when the runs evaluated during training: ``--set eval_every=N --set
+    eval_episodes=M``), else in their training episodes' deliveries; and whether every seed
+    gained less than :data:`CONVERGED_GAIN`."""
+    for key, source in (("eval/deliveries", "held-out"), ("charts/deliveries", "training")):
+        gains = [last_quarter_gain(h, key) for h in histories.values()]
+        gains = [g for g in gains if g == g]
+        if gains:
+            return {
+                "last_quarter_gain": float(np.mean(gains)),
+                "gain_source": source,
+                "converged": all(g < CONVERGED_GAIN for g in gains),
+            }
+    return {"last_quarter_gain": float("nan"), "gain_source": "", "converged": False}
+
+
 def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> list[dict]:
     """One dict per row: label, key, mean, sd, seed_sd, unassigned, n, paper figures."""
     ceiling = CEILING if CEILING in reference else "oracle"
@@ -222,6 +239,7 @@ def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> li
                 "conflicts": s["conflicts"][0],
                 "learned": True,
                 "seed_means": {k: float(v) for k, v in zip(per_seed, seed_means, strict=True)},
+                **convergence(learned[key].get("histories", {})),
             }
         )
     for row in out:
@@ -235,20 +253,32 @@ def markdown(rows: list[dict], header: str = "") -> str:
     lines = [header] if header else []
     lines += [
         "| method | deliveries/ep (mean ± sd) | seed sd | × ceiling | unassigned % | idle % "
-        "| conflicts/ep | runs | paper deliveries | paper unassigned % |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| conflicts/ep | runs | last-quarter gain | paper deliveries | paper unassigned % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    footnote = ""
     for r in rows:
         paper = r["paper"]
         p_del = f"{paper[0]:.2f} ± {paper[1]:.2f}" if paper else ""
         p_un = f"{paper[2]:.2f}" if paper else ""
         seed_sd = f"{r['seed_sd']:.2f}" if r["seed_sd"] == r["seed_sd"] else ""
+        gain = r.get("last_quarter_gain", float("nan"))
+        gain_text = ""
+        if gain == gain:
+            mark = "" if r["gain_source"] == "held-out" else " †"
+            percent = round(100 * gain, 1) + 0.0  # + 0.0: no "-0.0" for a flat line
+            gain_text = f"{percent:+.1f} %{mark}" + ("" if r["converged"] else " (not flat)")
+            if mark:
+                footnote = (
+                    "\n† in the training episodes' deliveries: those runs did not evaluate on "
+                    "held-out worlds during training.\n"
+                )
         lines.append(
             f"| {r['label']} | {r['mean']:.2f} ± {r['sd']:.2f} | {seed_sd} | "
             f"{r['of_oracle']:.3f} | {r['unassigned']:.2f} | {r['idle']:.1f} | "
-            f"{r['conflicts']:.2f} | {r['n']} | {p_del} | {p_un} |"
+            f"{r['conflicts']:.2f} | {r['n']} | {gain_text} | {p_del} | {p_un} |"
         )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" + footnote
 
 
 def per_world_deliveries(

@@ -26,6 +26,36 @@ def read_csv(path: str | Path) -> list[dict[str, float]]:
         ]
 
 
+CONVERGED_GAIN = 0.01
+"""A run counts as converged when its held-out metric gained less than this (relative) over the
+last quarter of its iterations."""
+
+
+def last_quarter_gain(history: list[dict], key: str, fraction: float = 0.25) -> float:
+    """Relative change of ``key`` over the last ``fraction`` of a run's iterations.
+
+    From a least-squares line through the run's points in that stretch (a single evaluation is
+    noisy; the line is what "still improving" means): (line at the last iteration - line at the
+    stretch's start) / |line at its start|. NaN with fewer than two points there, or a line
+    through zero at the start."""
+    import numpy as np
+
+    last = max((r["iteration"] for r in history if r.get("iteration") == r.get("iteration")),
+               default=float("nan"))  # fmt: skip
+    start = last * (1.0 - fraction)
+    points = [
+        (r["iteration"], r[key])
+        for r in history
+        if r.get(key) == r.get(key) and key in r and r["iteration"] >= start
+    ]
+    if len({it for it, _ in points}) < 2:
+        return float("nan")
+    x, y = np.array(points, dtype=float).T
+    slope, intercept = np.polyfit(x, y, 1)
+    first, end = slope * start + intercept, slope * last + intercept
+    return float((end - first) / abs(first)) if first != 0 else float("nan")
+
+
 def curves_of(history: list[dict]) -> tuple[tuple[str, str], ...]:
     """The panels of a run's plot: its env's metric in training and held out, the return, and
     the PPO health figures."""

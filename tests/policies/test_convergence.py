@@ -1,0 +1,67 @@
+"""The warehouse table's convergence column: how much a run still gained over its last quarter."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from policies.evaluate_policy import markdown, table_rows
+from policies.learning_curves import last_quarter_gain
+
+
+def _history(values, key="eval/deliveries", every=1):
+    return [
+        {"iteration": i, **({key: float(v)} if i % every == 0 else {})}
+        for i, v in enumerate(values, start=1)
+    ]
+
+
+def test_gain_is_the_line_through_the_last_quarter_not_its_noisy_end_points():
+    rng = np.random.default_rng(0)
+    rising = 20 + 0.1 * np.arange(1, 101)  # 20.1 .. 30, +2.5 over the last 25 iterations
+    noisy = rising + rng.normal(0, 0.3, 100)
+    gain = last_quarter_gain(_history(noisy), "eval/deliveries")
+    assert math.isclose(gain, 2.5 / 27.5, rel_tol=0.1)
+    flat = 30 + rng.normal(0, 0.3, 100)
+    assert abs(last_quarter_gain(_history(flat), "eval/deliveries")) < 0.01
+    # only the last quarter counts: a climb that ended long ago is flat now
+    early = np.minimum(20 + np.arange(100), 50.0)
+    assert abs(last_quarter_gain(_history(early), "eval/deliveries")) < 1e-9
+
+
+def test_gain_reads_sparse_evaluations_and_is_nan_without_two_points():
+    values = 20 + 0.1 * np.arange(1, 101)
+    sparse = _history(values, every=10)  # evaluations at 10, 20, .., 100: 80, 90, 100 in range
+    assert math.isclose(last_quarter_gain(sparse, "eval/deliveries"), 2.5 / 27.5, rel_tol=0.05)
+    assert math.isnan(last_quarter_gain(_history(values, every=50), "eval/deliveries"))
+    assert math.isnan(last_quarter_gain(_history(values), "eval/other"))
+
+
+def test_table_says_which_rows_are_still_improving_and_from_which_episodes():
+    kpi = dict(deliveries=30.0, unassigned_pct=1.0, idle_pct=2.0, conflicts=0.0, collisions=0.0)
+    episodes = [kpi]
+    climbing = 20 + 0.1 * np.arange(1, 101)
+    learned = {
+        "none": {
+            "seeds": {"seed0": episodes},
+            "histories": {"seed0": _history(np.full(100, 30.0))},
+        },
+        "dial": {
+            "seeds": {"seed0": episodes, "seed1": episodes},
+            "histories": {
+                "seed0": _history(np.full(100, 30.0)),
+                "seed1": _history(climbing, key="charts/deliveries"),
+            },
+        },
+    }
+    rows = {r["key"]: r for r in table_rows({}, learned)}
+    assert rows["none"]["converged"] and rows["none"]["gain_source"] == "held-out"
+    # one seed evaluated held out: that source is used, the other seed has none there
+    assert rows["dial"]["converged"] and rows["dial"]["gain_source"] == "held-out"
+    del learned["dial"]["histories"]["seed0"]
+    rows = {r["key"]: r for r in table_rows({}, learned)}
+    assert not rows["dial"]["converged"] and rows["dial"]["gain_source"] == "training"
+    text = markdown(list(rows.values()))
+    assert "+9.1 % † (not flat)" in text and "† in the training episodes" in text
+    assert "| +0.0 % |" in text
