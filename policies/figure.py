@@ -58,9 +58,15 @@ def eval_curve(histories: list[list[dict]], env: str) -> tuple[np.ndarray, np.nd
 
 
 def final_scores(histories: list[list[dict]], env: str) -> list[float]:
-    """Each seed's final score: the mean of its last FINAL_EVALS evaluations."""
-    _, values = eval_curve(histories, env)
-    return [] if values.size == 0 else values[:, -FINAL_EVALS:].mean(axis=1).tolist()
+    """Each seed's final score: the mean of its own last FINAL_EVALS evaluations (not of the
+    evaluations every seed has: one seed still training would cut every other seed's score
+    back to its own early steps)."""
+    out = []
+    for h in histories:
+        _, values = eval_curve([h], env)
+        if values.size:
+            out.append(float(values[0, -FINAL_EVALS:].mean()))
+    return out
 
 
 def first_step_reaching(histories: list[list[dict]], env: str, level: float) -> list[float]:

@@ -101,6 +101,11 @@ def test_figure_and_table_from_runs(tmp_path, capsys):
         _fake_run(tmp_path, "tj-easy", "none", s, [0.5, 0.991, 1.0], "success")
     runs = load_runs(tmp_path)
     assert final_scores(runs["find-goal"]["scalecomm"], "find-goal") == [110.0, 111.0, 112.0]
+    partial = tmp_path / "partial"
+    _fake_run(partial, "find-goal", "none", 0, [400, 300, 200, 150, 100], "length")
+    _fake_run(partial, "find-goal", "none", 1, [400, 350], "length")  # still training
+    # each seed's own last evaluations: the unfinished seed does not cut the other one short
+    assert final_scores(load_runs(partial)["find-goal"]["none"], "find-goal") == [150.0, 375.0]
     text = table(runs)
     assert (
         "| find-goal (episode length) | AEComm | 3 | 301.7 ± 1.7 | ~ 215 | worse |  | "
