@@ -443,6 +443,7 @@ def run_node(make_node: Callable, run: Callable, args: list[str] | None = None) 
     node was never built (interrupted while starting)."""
     import rclpy
 
+    dump_stacks_on_request()  # however the node was started (scalecomm, ros2 run, a script)
     init_ros(args)
     node = None
     code = None
