@@ -33,16 +33,42 @@ def base_method(folder: str) -> str:
     return folder
 
 
+class RunHistory(list):
+    """The rows of one run's progress.csv, and whether the run has done all its iterations
+    (its config.yaml's ``iterations``; a run without one counts as finished)."""
+
+    finished: bool = True
+
+
+def _history(csv_path: Path) -> RunHistory:
+    history = RunHistory(read_csv(csv_path))
+    config = csv_path.with_name("config.yaml")
+    if history and config.is_file():
+        import yaml
+
+        planned = (yaml.safe_load(config.read_text()) or {}).get("iterations")
+        if planned is not None:
+            history.finished = int(history[-1].get("iteration", 0)) >= int(planned)
+    return history
+
+
 def load_runs(root: str | Path, envs=FIGURE_ENVS, methods=METHODS) -> dict:
-    """{env: {method: [rows of one seed's progress.csv, ...]}} for the runs that exist."""
+    """{env: {method: [one seed's progress rows (a RunHistory), ...]}} for the runs that exist,
+    finished or still training."""
     runs: dict[str, dict[str, list[list[dict]]]] = {}
     for env in envs:
         for method in methods:
             for csv_path in sorted((Path(root) / env / method).glob("seed*/progress.csv")):
-                rows = read_csv(csv_path)
+                rows = _history(csv_path)
                 if rows:
                     runs.setdefault(env, {}).setdefault(method, []).append(rows)
     return runs
+
+
+def seeds_cell(histories: list[list[dict]]) -> str:
+    """The table's seed count, and how many of them are still training."""
+    training = sum(not getattr(h, "finished", True) for h in histories)
+    return f"{len(histories)} ({training} still training)" if training else str(len(histories))
 
 
 def eval_curve(histories: list[list[dict]], env: str) -> tuple[np.ndarray, np.ndarray]:
@@ -157,7 +183,8 @@ def table(runs: dict, envs=FIGURE_ENVS) -> str:
                 reach = ", ".join("never" if math.isnan(s) else str(int(s)) for s in steps)
             score = f"{m:.1f} (one seed: no CI)" if math.isnan(h) else f"{m:.1f} ± {h:.1f}"
             lines.append(
-                f"| {env} ({b.label}) | {label(method)} | {len(scores)} | {score} | "
+                f"| {env} ({b.label}) | {label(method)} | {seeds_cell(runs[env][method])} | "
+                f"{score} | "
                 f"{PAPER.get(env, {}).get(base_method(method), '')} | {vs} | {reach} | "
                 f"{', '.join(f'{x:.1f}' for x in scores)} |"
             )

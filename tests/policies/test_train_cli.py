@@ -104,8 +104,15 @@ def test_figure_and_table_from_runs(tmp_path, capsys):
     partial = tmp_path / "partial"
     _fake_run(partial, "find-goal", "none", 0, [400, 300, 200, 150, 100], "length")
     _fake_run(partial, "find-goal", "none", 1, [400, 350], "length")  # still training
+    for seed in (0, 1):  # both planned 5 evaluations' worth of iterations
+        (partial / "find-goal" / "none" / f"seed{seed}" / "config.yaml").write_text(
+            "iterations: 50\n"
+        )
     # each seed's own last evaluations: the unfinished seed does not cut the other one short
     assert final_scores(load_runs(partial)["find-goal"]["none"], "find-goal") == [150.0, 375.0]
+    assert "| find-goal (episode length) | no communication | 2 (1 still training) |" in table(
+        load_runs(partial)
+    )
     text = table(runs)
     assert (
         "| find-goal (episode length) | AEComm | 3 | 301.7 ± 1.7 | ~ 215 | worse |  | "
