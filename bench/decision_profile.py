@@ -173,6 +173,8 @@ def main(argv=None) -> int:
     robots, memory = np.arange(B, dtype=np.int64), policy.initial_state(B)
     forward_obs = {k: np.repeat(v, B, axis=0) for k, v in batch_obs.items()}
     forward_peers, forward_mask = np.repeat(vectors[None], B, 0), np.repeat(mask[None], B, 0)
+    for runtime in runtimes.values():  # as an agent does once it knows its fleet's sizes
+        runtime.warm_up(lay, peers=forward_peers.shape[1], batch=B)
 
     def forward_of(runtime):
         return lambda: runtime.act_batch(forward_obs, robots, forward_peers, forward_mask, memory)

@@ -84,6 +84,15 @@ class OnnxForward:
     name = "onnx"
 
     def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.session = self._session()
+        # The exporter drops inputs a graph does not read (robot ids of a shared network).
+        self.inputs = [i.name for i in self.session.get_inputs()]
+        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        self.fixed: tuple[tuple[int, int], object] | None = None
+        """((batch, peers), a session planned for exactly those sizes), see :meth:`fix_shape`."""
+
+    def _session(self, sizes: dict[str, int] | None = None):
         import onnxruntime as ort
 
         options = ort.SessionOptions()
@@ -91,16 +100,47 @@ class OnnxForward:
         options.inter_op_num_threads = 1
         options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
         options.log_severity_level = 3  # errors only: its notes on pruned inputs are noise
-        self.path = Path(path)
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-        # The exporter drops inputs a graph does not read (robot ids of a shared network).
-        self.inputs = [i.name for i in self.session.get_inputs()]
-        self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
+        for name, size in (sizes or {}).items():
+            options.add_free_dimension_override_by_name(name, size)
+        return ort.InferenceSession(str(self.path), options, providers=["CPUExecutionProvider"])
+
+    def fix_shape(self, batch: int, peers: int, sample: tuple) -> bool:
+        """Plan a second session for exactly ``batch`` robots and ``peers`` peers (the sizes a
+        host or a standalone agent always calls with), used for calls of those sizes.
+
+        With the sizes known, ONNX Runtime folds the graph's shape arithmetic and inlines its
+        ``If`` (the exporter's empty-batch guard, around the whole network): about 15 % less
+        CPU a call once per 100 ms, median and p99 (BENCHMARKS.md "Inference runtimes"). Kept
+        only if it gives the general session's outputs on ``sample`` (inputs of those sizes);
+        True when it is in use."""
+        names = self._dim_names()
+        if names is None or batch < 1:
+            return False
+        fixed = self._session({names[0]: batch, names[1]: peers})
+        feed = graph_feed(self.inputs, *sample)
+        same = all(
+            np.allclose(a, b, rtol=1e-5, atol=1e-5, equal_nan=True)
+            for a, b in zip(self.session.run(None, feed), fixed.run(None, feed), strict=True)
+        )
+        self.fixed = ((batch, peers), fixed) if same else None
+        return same
+
+    def _dim_names(self) -> tuple[str, str] | None:
+        """The symbolic names of the batch and peer sizes (``peer_messages``: batch, peers,
+        d); None when the graph has no such input or fixed sizes already."""
+        found = {i.name: i.shape for i in self.session.get_inputs()}
+        shape = found.get("peer_messages")
+        if not shape or len(shape) != 3 or not all(isinstance(d, str) for d in shape[:2]):
+            return None
+        return shape[0], shape[1]
 
     def __call__(self, obs, robots, peer_messages, peer_mask, states) -> tuple[np.ndarray, ...]:
         """(logits, message, symbol, state) of B robots."""
         feed = graph_feed(self.inputs, obs, robots, peer_messages, peer_mask, states)
-        return tuple(self.session.run(None, feed))
+        session = self.session
+        if self.fixed is not None and self.fixed[0] == peer_messages.shape[:2]:
+            session = self.fixed[1]
+        return tuple(session.run(None, feed))
 
 
 class NumpyForward:

@@ -138,13 +138,19 @@ class PolicyRuntime:
             "mask": np.zeros((batch, lay.num_candidates), np.int8),
             "scan": np.zeros((batch, lay.scan_bins), np.float32),
         }
-        self.act_batch(
-            obs,
-            np.zeros(batch, np.int64),
-            np.zeros((batch, peers, self.message_dim), np.float32),
-            np.zeros((batch, peers), bool),
-            self.initial_state(batch),
-        )
+        robots = np.zeros(batch, np.int64)
+        messages = np.zeros((batch, peers, self.message_dim), np.float32)
+        mask = np.zeros((batch, peers), bool)
+        self.act_batch(obs, robots, messages, mask, self.initial_state(batch))
+        fix_shape = getattr(self.forward, "fix_shape", None)
+        if fix_shape is not None:  # ONNX Runtime: a session planned for these very sizes
+            rng = np.random.default_rng(0)
+            sample_obs = rng.standard_normal((batch, lay.flat_size)).astype(np.float32)
+            sample_messages = rng.standard_normal(messages.shape).astype(np.float32)
+            sample_mask = rng.random(mask.shape) < 0.7
+            fix_shape(batch, peers, (sample_obs, robots, sample_messages, sample_mask,
+                                     self.initial_state(batch)))  # fmt: skip
+            self.act_batch(obs, robots, messages, mask, self.initial_state(batch))
 
     def receive(self, latent: np.ndarray, symbol: int) -> np.ndarray:
         """The vector to attend over for a received message: the latent itself, or the codebook

@@ -62,6 +62,36 @@ def test_the_onnx_copy_agrees_with_the_file_in_every_edge_case(tmp_path, method,
         np.testing.assert_allclose(got[3], want[3], atol=tol.state_abs)
 
 
+@pytest.mark.parametrize(
+    ("method", "memory"), [("scalecomm", "none"), ("cacl", "gru")], ids=["shared", "per-agent-gru"]
+)
+def test_the_session_planned_for_a_fleets_sizes_runs_them_and_agrees(tmp_path, method, memory):
+    """warm_up with a fleet's sizes plans a second session for them; calls of those sizes run
+    on it and give the general session's outputs, other sizes still run on the general one."""
+    path = _untrained(tmp_path, method, memory)
+    onnx = PolicyRuntime.load(path, LAYOUT, runtime="onnx")
+    onnx.warm_up(LAYOUT, peers=2, batch=3)
+    forward = onnx.forward
+    assert forward.fixed is not None and forward.fixed[0] == (3, 2)
+    general = OnnxForward(forward.path)
+    used = []
+    for session in (forward.session, forward.fixed[1]):
+        run = session.run
+        session.run = lambda *a, _run=run, _s=session: used.append(_s) or _run(*a)
+    rng = np.random.default_rng(3)
+    for batch, peers in ((3, 2), (1, 2), (3, 5)):
+        args = (
+            rng.standard_normal((batch, LAYOUT.flat_size)).astype(np.float32),
+            np.arange(batch, dtype=np.int64),
+            rng.standard_normal((batch, peers, onnx.message_dim)).astype(np.float32),
+            rng.random((batch, peers)) < 0.6,
+            onnx.initial_state(batch),
+        )
+        for got, want in zip(forward(*args), general(*args), strict=True):
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+        assert used[-1] is (forward.fixed[1] if (batch, peers) == (3, 2) else forward.session)
+
+
 class _Skewed:
     """An ONNX session whose logits are off by 0.02 with no peers (as an export seen outside
     the project was), or whose memory drifts."""
