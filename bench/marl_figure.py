@@ -93,6 +93,10 @@ def main(argv=None) -> int:
         "--recurrent", choices=["none", "gru", "lstm"], default=MEMORY,
         help="the policies' memory (none: feed-forward, in runs named without a suffix)",
     )  # fmt: skip
+    parser.add_argument(
+        "--message-worth", action="store_true",
+        help="the table also gives each seed's messages' worth (scalecomm figure --message-worth)",
+    )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
     runs, threads = Path(args.runs), args.threads_per_run or 1
@@ -116,6 +120,10 @@ def main(argv=None) -> int:
     figure = ["--runs", str(runs), "--out", args.out, "--table", args.table, "--envs", *args.envs]
     if memory != "none":
         figure += ["--methods", *(f"{m}-{memory}" for m in args.methods)]
+    else:
+        figure += ["--methods", *args.methods]
+    if args.message_worth:
+        figure.append("--message-worth")
     return figure_main(figure) or (1 if failures else 0)
 
 

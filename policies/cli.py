@@ -609,6 +609,11 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
                         help="panels (default: the figure's)")  # fmt: skip
     parser.add_argument("--methods", nargs="+", metavar="METHOD",
                         help="run folders to draw (default: the figure's six methods)")  # fmt: skip
+    parser.add_argument(
+        "--message-worth", action="store_true",
+        help="also evaluate each run's final policy with every peer masked: what its messages "
+        "are worth (cached in the run's message_worth.json)",
+    )  # fmt: skip
     args = parse(parser, argv)
 
     def body() -> int:
@@ -618,7 +623,7 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
         if not runs:
             raise ValueError(f"no runs under {args.runs} (expected ENV/METHOD/seedK/progress.csv)")
         path = plot(runs, args.out, args.envs)
-        text = table(runs, args.envs)
+        text = table(runs, args.envs, worth=args.message_worth)
         if args.table:
             Path(args.table).write_text(text)
         print(text, end="")

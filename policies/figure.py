@@ -8,10 +8,14 @@ benchmark with one curve per method: the mean over seeds and a band of +- t_{0.9
 (the 95 % confidence interval of the mean over n seeds). The table gives each method's final
 score (mean of a run's last evaluations, then mean and 95 % CI over seeds) beside the paper's
 figures, and compares every baseline with SCALE-COMM: "tie" when the two intervals overlap.
+With ``worth=True`` it also gives what each seed's messages are worth
+(:func:`message_worth`): its final policy on the held-out episodes as trained, against the same
+policy with every peer masked, so a method whose score owes nothing to its messages shows it.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -38,10 +42,13 @@ class RunHistory(list):
     (its config.yaml's ``iterations``; a run without one counts as finished)."""
 
     finished: bool = True
+    path: Path | None = None
+    """The run's folder (its checkpoint.pt is the final policy)."""
 
 
 def _history(csv_path: Path) -> RunHistory:
     history = RunHistory(read_csv(csv_path))
+    history.path = csv_path.parent
     config = csv_path.with_name("config.yaml")
     if history and config.is_file():
         import yaml
@@ -93,6 +100,66 @@ def final_scores(histories: list[list[dict]], env: str) -> list[float]:
         if values.size:
             out.append(float(values[0, -FINAL_EVALS:].mean()))
     return out
+
+
+WORTH_FILE = "message_worth.json"
+"""Cache of :func:`message_worth` in a run's folder, for its checkpoint's iteration."""
+
+
+def message_worth(run: Path) -> tuple[float, float] | None:
+    """(score with messages, score with every peer masked) of the run's final policy (its
+    checkpoint) on the run's own held-out episodes (``eval_episodes``, greedy or sampled as it
+    evaluated), in the figure's units; None for a method that sends nothing or a run without a
+    checkpoint. Both evaluations play the same episodes from the same seed, so the difference is
+    the messages'. Cached in the run's ``message_worth.json`` until the checkpoint moves on."""
+    ckpt_path = Path(run) / "checkpoint.pt"
+    if not ckpt_path.is_file():
+        return None
+    from policies.checkpoint import config_of, load_checkpoint, load_trained
+
+    cache = Path(run) / WORTH_FILE
+    iteration = int(load_checkpoint(ckpt_path)["iteration"])
+    if cache.is_file():
+        kept = json.loads(cache.read_text())
+        if kept.get("iteration") == iteration:
+            return None if kept["read"] is None else (kept["read"], kept["masked"])
+    policy, ckpt = load_trained(ckpt_path)
+    result = None
+    if policy.sends:
+        from policies.evaluate import run_episodes, summarise
+
+        cfg = config_of(ckpt)
+        spec = cfg.spec()
+        episodes = cfg.eval_episodes or 1_000
+        scale = benchmark(cfg.env).scale
+
+        def score(masked: bool) -> float:
+            stats = run_episodes(policy, spec, episodes, greedy=cfg.eval_greedy, mask_peers=masked)
+            return summarise(stats, spec.metric)["mean"] * scale
+
+        result = (score(False), score(True))
+    kept = {"iteration": iteration, "read": None, "masked": None}
+    if result is not None:
+        kept.update(read=result[0], masked=result[1])
+    cache.write_text(json.dumps(kept, indent=1) + "\n")
+    return result
+
+
+def worth_cell(histories: list[list[dict]], env: str) -> str:
+    """Per seed, how much better its final policy does with its messages than with every peer
+    masked (in the metric's better direction: positive = the messages help); '-' for a method
+    that sends nothing."""
+    higher = benchmark(env).higher_is_better
+    cells = []
+    for h in histories:
+        found = message_worth(h.path) if getattr(h, "path", None) else None
+        if found is None:
+            cells.append("-")
+            continue
+        read, masked = found
+        gain = read - masked if higher else masked - read
+        cells.append(f"{gain:+.1f}")
+    return ", ".join(cells)
 
 
 def first_step_reaching(histories: list[list[dict]], env: str, level: float) -> list[float]:
@@ -160,13 +227,16 @@ def _compare(ours: tuple[float, float], ref: tuple[float, float], higher: bool) 
     return "better" if (m > rm) == higher else "worse"
 
 
-def table(runs: dict, envs=FIGURE_ENVS) -> str:
-    """Markdown table of final scores beside the paper's numbers."""
+def table(runs: dict, envs=FIGURE_ENVS, worth: bool = False) -> str:
+    """Markdown table of final scores beside the paper's numbers; ``worth``: and what each
+    seed's messages are worth (:func:`worth_cell`; evaluates each final policy twice, once)."""
     lines = [
         "| benchmark | method | seeds | final score (mean ± 95 % CI) | paper | vs SCALE-COMM | "
-        "first step >= 99 % (per seed) | final score per seed |",
-        "|---|---|---|---|---|---|---|---|",
-    ]
+        "first step >= 99 % (per seed) | final score per seed |"
+        + (" messages' worth per seed (final policy: as trained - every peer masked) |" if worth
+           else ""),
+        "|---|---|---|---|---|---|---|---|" + ("---|" if worth else ""),
+    ]  # fmt: skip
     for env in envs:
         if env not in runs:
             continue
@@ -187,6 +257,7 @@ def table(runs: dict, envs=FIGURE_ENVS) -> str:
                 f"{score} | "
                 f"{PAPER.get(env, {}).get(base_method(method), '')} | {vs} | {reach} | "
                 f"{', '.join(f'{x:.1f}' for x in scores)} |"
+                + (f" {worth_cell(runs[env][method], env)} |" if worth else "")
             )
     notes = [seeds_needed_note(env, runs[env]) for env in envs if env in runs]
     return "\n".join(lines) + "\n" + "".join(f"\n- {n}" for n in notes if n) + "\n"

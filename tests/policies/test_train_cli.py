@@ -257,3 +257,44 @@ def test_the_figure_names_recurrent_rows_and_the_anchor_method():
 
     assert label("aecomm-gru") == "AEComm (GRU)" and label("cacl-dial-lstm") == "CACL-DIAL (LSTM)"
     assert label("dial").startswith("DIAL") and label("my-method") == "my-method"
+
+
+def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_peers(tmp_path):
+    """``table(..., worth=True)``: per seed, the final policy's score as trained minus its score
+    with every peer masked, on the same held-out episodes; '-' for a method that sends nothing;
+    cached until the checkpoint moves on. A policy that cannot hear its peers (reader weights
+    zeroed) is worth exactly 0; one that hears them loudly is not, so the mask is applied."""
+    from policies.checkpoint import load_checkpoint
+    from policies.figure import WORTH_FILE, message_worth
+
+    tiny = [a if a != "eval_episodes=2" else "eval_episodes=24" for a in TINY]
+    for method in ("none", "aecomm"):
+        out = tmp_path / "pp-7x7" / method / "seed0"
+        assert train_main(["--env", "pp-7x7", "--method", method, "--out", str(out), *tiny]) == 0
+    run = tmp_path / "pp-7x7" / "aecomm" / "seed0"
+    ckpt_path = run / "checkpoint.pt"
+    ckpt = load_checkpoint(ckpt_path)
+
+    def with_reader(scale: float) -> None:
+        state = dict(ckpt)
+        weights = dict(state["policy_state"])
+        for key in [k for k in weights if "reader." in k]:
+            weights[key] = torch.randn_like(weights[key]) * scale
+        state["policy_state"] = weights
+        torch.save(state, ckpt_path)
+        (run / WORTH_FILE).unlink(missing_ok=True)
+
+    with_reader(0.0)
+    read, masked = message_worth(run)
+    assert read == masked
+    with_reader(50.0)
+    read, masked = message_worth(run)
+    assert read != masked
+    text = table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"], worth=True)
+    assert "messages' worth per seed" in text
+    assert f"| {read - masked:+.1f} |" in text  # higher is better on pp-7x7
+    assert "| no communication | 1 |" in text and text.count("| - |") == 1
+    cached = (run / WORTH_FILE).stat().st_mtime_ns
+    assert message_worth(run) == (read, masked)
+    assert (run / WORTH_FILE).stat().st_mtime_ns == cached  # not evaluated again
+    assert "messages' worth" not in table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"])
