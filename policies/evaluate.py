@@ -15,7 +15,7 @@ import torch
 
 from policies.envs import EnvSpec
 from policies.policy import CommPolicy
-from policies.rollout import policy_step, sample_actions
+from policies.rollout import policy_step, readable, sample_actions
 from sim_world.stats import mean_sd, t_half_width
 
 EVAL_SEEDS = {"warehouse": 10_000, "grid": 1_000_003}
@@ -31,6 +31,7 @@ class EagerActor:
     def __init__(self, policy: CommPolicy):
         self.policy = policy.eval()
         self.message_dim, self.state_dim = policy.message_dim, policy.state_dim
+        self.message_delay = policy.message_delay
 
     def step(
         self, obs, prev_sent, msg_valid, state, start
@@ -108,8 +109,9 @@ def _one_batch(policy, spec, n, seed, greedy, mask_peers) -> list[dict[str, floa
     finished: dict[int, dict[str, float]] = {}
     running = np.ones(E, dtype=bool)
     while len(finished) < E:
+        heard = readable(policy, msg_valid, present & (not mask_peers))
         logits, sent, new_state = policy.step(
-            torch.from_numpy(obs), prev_sent, torch.from_numpy(msg_valid), state,
+            torch.from_numpy(obs), prev_sent, torch.from_numpy(heard), state,
             torch.from_numpy(start),
         )  # fmt: skip
         if greedy:

@@ -197,6 +197,8 @@ class CommPolicy(nn.Module):
         self.dial = first.dial
         self.wire = wire or first.wire
         self.needs_noise = first.needs_noise
+        self.message_delay = int(methods.comm.delay)
+        """1: peers' messages of the previous step are read; 0: of this step (grids only)."""
         self.state_dim = self.nets[0].memory.state_dim
         self.register_buffer("peers", peer_table(spec.num_agents), persistent=False)
 

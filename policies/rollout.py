@@ -2,10 +2,12 @@
 (:class:`Runner`), what an iteration collects (:class:`Rollout`) and how
 (:func:`collect_rollout`); :mod:`policies.trainer` learns from it.
 
-Message timing, the same as the ROS stack's and the sources': at step t every agent acts on its
-observation o_t and on what its peers sent at step t - 1, and sends its own message of o_t,
-which its peers read at t + 1. A peer's message is readable if the peer was present at t - 1
-and the copy's episode did not end in between (a copy's first step reads no message).
+Message timing, the same as the ROS stack's (and AEComm's and DIAL's): at step t every agent
+acts on its observation o_t and on what its peers sent at step t - 1, and sends its own message
+of o_t, which its peers read at t + 1. A peer's message is readable if the peer was present at
+t - 1 and the copy's episode did not end in between (a copy's first step reads no message). With
+``CommConfig.delay`` 0 (grids only) the peers' messages of o_t are read at t, as CommNet's and
+IC3Net's communication passes do, from the peers present at t.
 
 Memory: each agent's state is carried from step to step and zeroed where its trajectory starts
 (the step after its ``agent_done``: a new episode, a new car in a Traffic-Junction slot).
@@ -82,9 +84,15 @@ class Runner:
     def act(self, policy: CommPolicy, noise: Tensor | None = None) -> StepOutput:
         """One step of every agent on the current observation (nothing is stepped yet)."""
         return policy_step(
-            policy, torch.from_numpy(self.obs), self.prev_sent, torch.from_numpy(self.msg_valid),
-            self.state, torch.from_numpy(self.start), noise,
+            policy, torch.from_numpy(self.obs), self.prev_sent,
+            torch.from_numpy(self.readable(policy)), self.state, torch.from_numpy(self.start),
+            noise,
         )  # fmt: skip
+
+    def readable(self, policy: CommPolicy) -> np.ndarray:
+        """(E, N) whose messages the agents read now: those sent at the previous step by agents
+        then present (``msg_valid``), or, with ``message_delay`` 0, by agents present now."""
+        return readable(policy, self.msg_valid, self.present)
 
     @torch.no_grad()
     def refresh(self, policy: CommPolicy) -> None:
@@ -95,6 +103,12 @@ class Runner:
         _, _, u = policy.sense(obs, self.agent)
         noise = None if self.prev_noise is None else self.prev_noise.reshape(E * N, -1)
         self.prev_sent = policy.transmit(u, self.agent, noise).reshape(E, N, -1)
+
+
+def readable(policy, msg_valid: np.ndarray, present: np.ndarray) -> np.ndarray:
+    """Which agents' messages are read at a step: ``msg_valid`` (sent at the previous step and
+    still current) for ``message_delay`` 1, ``present`` (sent now) for 0."""
+    return present if getattr(policy, "message_delay", 1) == 0 else msg_valid
 
 
 @torch.no_grad()
@@ -110,23 +124,28 @@ def policy_step(
 ) -> StepOutput:
     """One forward for all E x N agents: obs (E, N, D), what they sent at the previous step
     (E, N, d) and whether it is readable (E, N), memory state (E, N, S) and trajectory starts
-    (E, N)."""
+    (E, N). A policy with ``message_delay`` 0 reads what the peers send now instead of
+    ``prev_sent``; ``msg_valid`` is then whether they are present now (:func:`readable`)."""
     E, N = obs.shape[:2]
     agent = agent_index(E, N)
     flat = obs.reshape(E * N, -1)
     noise = None if noise is None else noise.reshape(E * N, -1)
     P = policy.peers.shape[1]
-    peers = policy.read_peers(prev_sent).reshape(E * N, P, -1)
-    peer_mask = policy.gather_peers(msg_valid).reshape(E * N, P)
-    state, start = state.reshape(E * N, -1), start.reshape(E * N)
-    if len(policy.nets) == 1:  # the common case, without routing rows to their agents' nets
+    single = len(policy.nets) == 1  # the common case, without routing rows to agents' nets
+    if single:
         net = policy.nets[0]
         _, z, u = net.sense(flat)
         sent = net.transmit(u, noise, execute)
-        logits, values, new_state = net.decide(flat, z, u, peers, peer_mask, agent, state, start)
     else:
         _, z, u = policy.sense(flat, agent)
         sent = policy.transmit(u, agent, noise, execute)
+    heard = sent.reshape(E, N, -1) if policy.message_delay == 0 else prev_sent
+    peers = policy.read_peers(heard).reshape(E * N, P, -1)
+    peer_mask = policy.gather_peers(msg_valid).reshape(E * N, P)
+    state, start = state.reshape(E * N, -1), start.reshape(E * N)
+    if single:
+        logits, values, new_state = net.decide(flat, z, u, peers, peer_mask, agent, state, start)
+    else:
         x = policy.context(z, flat, u, peers, peer_mask, agent)
         y, new_state = policy.remember(x, state, start, agent)
         logits, values = policy.heads(y, flat, u, peers, peer_mask, agent)
@@ -152,7 +171,7 @@ class Rollout:
     episode: Tensor
     """(T + 1, E) int64 episode id of each copy's step (distinct across copies)."""
     msg_valid: Tensor
-    """(T, E, N) agent j's message of step t - 1 is readable at step t."""
+    """(T, E, N) agent j's message of step t - 1 (of step t, with delay 0) is readable at t."""
     start: Tensor
     """(T, E, N) the agent's trajectory starts at step t (its memory is zeroed)."""
     state: Tensor
@@ -235,7 +254,8 @@ def collect_rollout(
         present[t + 1] = runner.present
         episode[t + 1] = runner.episode
         for name, value in (
-            ("msg_valid", runner.msg_valid), ("start", runner.start), ("acting", runner.acting),
+            ("msg_valid", runner.readable(policy)), ("start", runner.start),
+            ("acting", runner.acting),
             ("actions", act), ("logp", logp.numpy()), ("values", out.values.numpy()),
             ("rewards", rewards), ("agent_done", res.agent_done),
         ):  # fmt: skip

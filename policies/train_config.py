@@ -224,6 +224,14 @@ def validate(cfg: TrainConfig) -> None:
         raise ValueError("init_ckpt is a warehouse Phase I checkpoint; grids run Phase I in place")
     if cfg.add_rate_start is not None:
         _validate_curriculum(cfg)
+    delay = cfg.methods.comm.delay
+    if delay not in (0, 1):
+        raise ValueError(f"methods.comm.delay must be 0 or 1, got {delay!r}")
+    if delay == 0 and spec.kind == "warehouse":
+        raise ValueError(
+            "methods.comm.delay 0 (messages read in the step they are sent) is for the grids: "
+            "the ROS agents read their peers' messages of the previous step"
+        )
 
 
 def _validate_minibatches(cfg: TrainConfig) -> None:

@@ -27,9 +27,10 @@ Definitions (the paper leaves them open; these are ours):
   tasks). A new agent in a slot starts a new trajectory even in the step the old one left. The
   rollout's last decision is bootstrapped from V of the next observation when that is a
   decision step, else left out of the update.
-* **messages**: read at t + 1 (:mod:`policies.rollout`). In the update, the peers' messages of
-  step t - 1 are recomputed from the stored observations with the current parameters: with
-  gradients for a DIAL method (the receivers' loss trains the senders), without for the others.
+* **messages**: read at t + 1 (:mod:`policies.rollout`; at t with ``methods.comm.delay`` 0, on
+  the grids). In the update, the peers' messages of step t - 1 (t) are recomputed from the
+  stored observations with the current parameters: with gradients for a DIAL method (the
+  receivers' loss trains the senders), without for the others.
 * **memory**: with ``policy.memory`` gru / lstm the update replays sequence chunks of
   ``seq_len`` steps of a copy (all its agents) from the memory state the rollout stored at the
   chunk's start (CleanRL's ``ppo_atari_lstm.py`` replays whole rollouts from the rollout's
@@ -201,14 +202,17 @@ def trainable_samples(ro: Rollout, cfg: TrainConfig) -> Samples:
 def _peer_messages(
     policy: CommPolicy, ro: Rollout, t: Tensor, e: Tensor, i: Tensor
 ) -> tuple[Tensor, Tensor]:
-    """(read (B, P, r), mask (B, P)) of the messages the peers of rows (t, e, i) sent at t - 1,
-    recomputed from the stored observations (with gradients for a DIAL method)."""
+    """(read (B, P, r), mask (B, P)) of the messages the peers of rows (t, e, i) sent at t - 1
+    (at t with ``message_delay`` 0), recomputed from the stored observations (with gradients
+    for a DIAL method)."""
     B, P = t.shape[0], policy.peers.shape[1]
     if not policy.sends or P == 0:
         return torch.zeros(B, P, policy.read_dim), torch.zeros(B, P, dtype=torch.bool)
     mask = ro.msg_valid[t[:, None], e[:, None], policy.peers[i]]
     pj = policy.peers[i].reshape(-1)
-    tt, ee = t.repeat_interleave(P), e.repeat_interleave(P)
+    # obs index t + 1 is step t: the senders' step t - 1 is index t, their step t index t + 1
+    sent_at = t + 1 - policy.message_delay
+    tt, ee = sent_at.repeat_interleave(P), e.repeat_interleave(P)
     noise = None if ro.noise is None else ro.noise[tt, ee, pj]
     with torch.set_grad_enabled(policy.dial and torch.is_grad_enabled()):
         _, _, u = policy.sense(ro.obs[tt, ee, pj], pj)
@@ -266,7 +270,8 @@ def forward_chunks(
 
     receivers = agents.repeat(L * C)
     P = policy.peers.shape[1]
-    peers = policy.read_peers(sent[:-1]).reshape(L * C * N, P, -1)
+    heard = sent[1:] if policy.message_delay == 0 else sent[:-1]  # sent at t, or at t - 1
+    peers = policy.read_peers(heard).reshape(L * C * N, P, -1)
     mask = ro.msg_valid[steps[1:], cols[1:]][:, :, policy.peers].reshape(L * C * N, P)
     obs = now(obs_all.reshape((L + 1) * C * N, -1))
     x = policy.context(now(z), obs, now(u), peers, mask, receivers)

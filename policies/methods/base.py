@@ -16,8 +16,9 @@ receiver reads a peer's message, and adds its own auxiliary loss. The policy net
   PPO (SCALE-COMM: every term of the paper), or "" for none.
 
 **Timing.** A message computed from the observation at step t is read by the receivers at step
-t + 1 (as in IC3Net, AEComm and the ROS stack); nothing sent at t can reach a receiver's action
-at t.
+t + 1 (as in AEComm, DIAL and the ROS stack); nothing sent at t can reach a receiver's action
+at t. ``CommConfig.delay = 0`` reads it within the step instead, as CommNet's and IC3Net's
+communication passes do (grids only).
 
 **Detached vs DIAL.** A method with ``dial = False`` is read detached: no gradient of a
 receiver's loss reaches the sender (the paper's decoupling of message learning from policy
@@ -64,6 +65,11 @@ class CommConfig:
     num_prototypes: int = 16
     """P, codebook rows: the prototypes of methods that learn them (SCALE-COMM's Phase I), a
     fixed random unit codebook (seed 0) for the others (the warehouse's task bias reads it)."""
+    delay: int = 1
+    """Steps from a message's sending to its reading. 1: sent at t, read at t + 1 (the ROS
+    stack's timing, and AEComm's and DIAL's). 0: read in the step it is sent (CommNet's and
+    IC3Net's communication passes, inside one step's forward; the former grid trainer's). 0 is
+    for the grids only: a robot does not wait for its peers' messages of the same step."""
 
 
 @dataclass

@@ -74,6 +74,34 @@ def test_a_message_sent_at_t_reaches_the_receivers_only_at_t_plus_1(name, env):
     assert same == (name == "none"), name
 
 
+@pytest.mark.parametrize("name", ["none", "aecomm", "aecomm-dial", "cacl"])
+def test_with_delay_0_a_message_reaches_the_receivers_in_the_step_it_is_sent(name):
+    """``methods.comm.delay = 0`` (CommNet's and IC3Net's timing): agent 1's observation at t
+    changes agent 0's logits at t through agent 1's message of t; the previous step's messages
+    are not read at all; a masked peer is not heard."""
+    policy = _grid(name)
+    policy.message_delay = 0
+    E, N = 3, policy.num_agents
+    obs = _obs(policy, E)
+    other = obs.clone()
+    other[:, 1] = _obs(policy, E, seed=1)[:, 1]
+    noise_prev = torch.randn(E, N, policy.message_dim)  # whatever was sent before: unread
+    valid = torch.ones(E, N, dtype=torch.bool)
+    state, start = policy.initial_state(E, N), torch.ones(E, N, dtype=torch.bool)
+    a = policy_step(policy, obs, noise_prev, valid, state, start, execute=True)
+    b = policy_step(policy, other, noise_prev, valid, state, start, execute=True)
+    same = torch.allclose(a.logits[:, 0], b.logits[:, 0])
+    if policy.wire == "bits" and torch.equal(a.sent[:, 1], b.sent[:, 1]):
+        pytest.skip("an untrained net's bits did not move with the observation")
+    assert same == (name == "none"), name
+    c = policy_step(policy, obs, torch.zeros_like(noise_prev), valid, state, start, execute=True)
+    torch.testing.assert_close(a.logits, c.logits)  # the previous step's messages: unread
+    deaf = torch.zeros(E, N, dtype=torch.bool)
+    d = policy_step(policy, obs, noise_prev, deaf, state, start, execute=True)
+    e = policy_step(policy, other, noise_prev, deaf, state, start, execute=True)
+    torch.testing.assert_close(d.logits[:, 0], e.logits[:, 0])  # masked: not heard
+
+
 def _receiver_grad_on_sender(name: str) -> float:
     """|d (agent 0's logits at t) / d (agent 1's observation at t - 1)| through the message."""
     policy = _grid(name)

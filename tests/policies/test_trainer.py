@@ -198,6 +198,8 @@ def test_traffic_junction_curriculum_ramps_the_arrival_rate_in_training_only():
         ("warehouse", ["wire=token", "init=scratch"], "token wire needs prototypes"),
         ("tj-easy", ["methods.comm.message_dim=20", "method=aecomm"], "at most 15"),
         ("tj-easy", ["grid={nope: 1}"], "unknown grid setting"),
+        ("tj-easy", ["methods.comm.delay=2"], "delay must be 0 or 1"),
+        ("warehouse", ["methods.comm.delay=0"], "is for the grids"),
     ],
 )
 def test_a_config_that_cannot_run_is_refused_in_one_line(env, sets, message):
@@ -206,3 +208,36 @@ def test_a_config_that_cannot_run_is_refused_in_one_line(env, sets, message):
     with pytest.raises(ValueError, match=message):
         new_state(make_config(env, "none" if "method=aecomm" not in sets else "aecomm",
                               overrides=[s for s in sets if s != "method=aecomm"]))  # fmt: skip
+
+
+@pytest.mark.parametrize("delay", [1, 0])
+@pytest.mark.parametrize("method", ["aecomm-dial", "cacl"])
+def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, delay):
+    """Before any update, the update's forward passes (sequence chunks and single samples) give
+    the log-probabilities the rollout acted with: the peers' messages they recompute are the
+    ones read in the rollout, at the rollout's timing (t - 1, or t with delay 0), with the same
+    DIAL noise and masks."""
+    from policies.checkpoint import build_policy
+    from policies.rollout import Runner, collect_rollout, masked_log_probs
+    from policies.trainer import forward_chunks, forward_samples
+
+    cfg = make_config("pp-7x7", method, overrides=[*TINY, f"methods.comm.delay={delay}"])
+    policy = build_policy(cfg)
+    env = cfg.spec().make(3, 2)
+    runner = Runner(cfg.spec(), env, policy, noise_std=2.0)
+    collect_rollout(runner, policy, 95, torch.Generator().manual_seed(1), 2.0)
+    ro = collect_rollout(runner, policy, 12, torch.Generator().manual_seed(2), 2.0)
+    assert len(ro.episodes) == 3  # the 100-step episodes end inside this rollout
+    # delay 1: a new episode's first step hears nothing; delay 0: every present peer, always
+    assert ro.msg_valid.any() and ro.msg_valid.all() == (delay == 0)
+    actions, rollout_logp = torch.as_tensor(ro.actions), torch.as_tensor(ro.logp)
+    with torch.no_grad():
+        out = forward_chunks(policy, ro, np.arange(3), np.zeros(3, dtype=np.int64), 12, 0.0)
+        logp, _ = masked_log_probs(out.logits.reshape(-1, out.logits.shape[-1]))
+        picked = logp.gather(1, actions.reshape(-1, 1))[:, 0].reshape(rollout_logp.shape)
+        torch.testing.assert_close(picked, rollout_logp, atol=1e-5, rtol=1e-5)
+        idx = np.argwhere(np.ones(rollout_logp.shape, dtype=bool))
+        logits, _ = forward_samples(policy, ro, idx)
+        logp, _ = masked_log_probs(logits)
+        picked = logp.gather(1, actions[tuple(idx.T)][:, None])[:, 0]
+        torch.testing.assert_close(picked, rollout_logp[tuple(idx.T)], atol=1e-5, rtol=1e-5)
