@@ -148,10 +148,13 @@ def message_worth(run: Path) -> tuple[float, float] | None:
 def worth_cell(histories: list[list[dict]], env: str) -> str:
     """Per seed, how much better its final policy does with its messages than with every peer
     masked (in the metric's better direction: positive = the messages help); '-' for a method
-    that sends nothing."""
+    that sends nothing; 'training' for a seed still training (its final policy is to come)."""
     higher = benchmark(env).higher_is_better
     cells = []
     for h in histories:
+        if not getattr(h, "finished", True):
+            cells.append("training")
+            continue
         found = message_worth(h.path) if getattr(h, "path", None) else None
         if found is None:
             cells.append("-")

@@ -298,3 +298,6 @@ def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_p
     assert message_worth(run) == (read, masked)
     assert (run / WORTH_FILE).stat().st_mtime_ns == cached  # not evaluated again
     assert "messages' worth" not in table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"])
+    (run / "config.yaml").write_text("iterations: 5\n")  # more planned: still training
+    text = table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"], worth=True)
+    assert "| training |" in text
