@@ -301,3 +301,29 @@ def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_p
     (run / "config.yaml").write_text("iterations: 5\n")  # more planned: still training
     text = table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"], worth=True)
     assert "| training |" in text
+
+
+def test_the_former_figure_comparison_tests_distributions_and_leaves_unfinished_runs_out(
+    tmp_path, capsys
+):
+    """bench/former_figure.py: our finished seeds beside the former figure's five, both means with
+    t intervals, Welch's and Mann-Whitney's p; a seed still training is named and left out."""
+    spec = importlib.util.spec_from_file_location("former", ROOT / "bench" / "former_figure.py")
+    former = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(former)
+    old = former.FORMER["pp-7x7"]["aecomm-dial"]  # 28.3, 17.6, 8.9, 7.7, 25.9
+    for seed, value in enumerate([3.0, 5.0, 4.0]):
+        _fake_run(tmp_path, "pp-7x7", "aecomm-dial", seed, [value] * 3, "return")
+    cut = tmp_path / "pp-7x7" / "aecomm-dial" / "seed2" / "config.yaml"
+    cut.write_text("iterations: 300\n")  # seed 2 planned more than its 30 iterations
+    text = former.table(tmp_path)
+    from scipy import stats
+
+    welch = stats.ttest_ind([3.0, 5.0], old, equal_var=False).pvalue
+    row = next(line for line in text.splitlines() if "| aecomm-dial |" in line)
+    assert "| 3.0, 5.0 | 4.0 ± 12.7 |" in row and f"| {welch:.2f} |" in row
+    assert "Still training, left out: pp-7x7/aecomm-dial/seed2." in text
+    assert "| none |" not in text  # no run of it: no row
+    assert all(math.isnan(p) for p in former.two_sample([1.0], old))  # one seed: no test
+    assert former.main(["--runs", str(tmp_path / "absent")]) == 2
+    assert capsys.readouterr().err.startswith("error: ")
