@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 from contextlib import contextmanager
 
 import pytest
@@ -164,9 +165,16 @@ def test_a_child_that_ignores_sigint_and_sigterm_is_killed_and_its_stack_reporte
     SIGKILL, are in the failure report; a child that ended on SIGINT is not reported."""
     from scalecomm_ros.launcher import _how_it_ended, _last_words
 
-    polite = "import time; print('ready', flush=True); time.sleep(60)"
+    # The polite child gets 2 s to act on SIGINT: with 0.5 s, CI on a loaded machine once saw it
+    # still asleep and SIGTERM'd (its log had no KeyboardInterrupt). It installs Python's own
+    # handler so that an ignored SIGINT inherited from whatever runs the tests cannot mask that.
+    polite = (
+        "import signal, time; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "print('ready', flush=True); time.sleep(60)"
+    )
     with _children(tmp_path, {"stubborn": STUBBORN_CHILD, "polite": polite}) as group:
-        group.stop(group.children, grace_s=0.5)
+        group.stop(group.children, grace_s=2.0)
+    assert group.children[1].returncode in (-signal.SIGINT, 130), group.children[1].returncode
     stubborn = group.children[0]
     assert [c.name for c in group.failed()] == ["stubborn"]
     assert _how_it_ended(stubborn) == "ended on neither SIGINT nor SIGTERM, killed"
