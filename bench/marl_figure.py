@@ -16,11 +16,15 @@ matrix resumes across sessions where it stopped; a failed run is retried once, t
 without stopping the others. Seeds are the outer loop, so a matrix cut short still has every
 method at the same number of seeds. Wall and CPU time per run go to ``runs/marl/timing.csv``;
 each call prints the CPU hours the figure has cost so far. Bad arguments (an unknown env or
-method, a budget below 1): one ``error:`` line, exit 2, nothing started.
+method, a budget below 1): one ``error:`` line, exit 2, nothing started. ``--plan`` trains
+nothing: it measures each (benchmark, method) for a few learning steps and prints what the runs
+still to train will cost in CPU hours, and in hours on this machine's cores
+(:mod:`policies.cost`).
 """
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
@@ -28,6 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from policies.benchmarks import FIGURE_ENVS, MEMORY, SEEDS, matrix, run_dir  # noqa: E402
 from policies.cli import OneLineParser, figure_main, parse, returns_code  # noqa: E402
+from policies.cost import plan, plan_table  # noqa: E402
 from policies.grid import (  # noqa: E402
     RESULT_FILE,
     Task,
@@ -97,6 +102,11 @@ def main(argv=None) -> int:
         "--message-worth", action="store_true",
         help="the table also gives each seed's messages' worth (scalecomm figure --message-worth)",
     )  # fmt: skip
+    parser.add_argument(
+        "--plan", action="store_true",
+        help="train nothing: measure each config for a few learning steps and print what the "
+        "runs still to train will cost, in CPU hours (policies.cost)",
+    )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
     runs, threads = Path(args.runs), args.threads_per_run or 1
@@ -104,6 +114,9 @@ def main(argv=None) -> int:
     tasks = grid_tasks(
         runs, args.envs, args.methods, args.seeds, args.iterations, args.set, threads, memory
     )
+    if args.plan:
+        print(plan_table(plan(tasks, progress=not args.no_progress), os.cpu_count() or 1))
+        return 0
     for line in resume_notes([(t.key, t.out) for t in tasks]):
         print(line, file=sys.stderr)
     outcomes = run_grid(

@@ -21,7 +21,9 @@ the reference rows and the paired comparisons (``table.md``, ``table.json``, ``t
 Its "last-quarter gain" column says whether each row had converged: the relative gain of a line
 through the last quarter of each run's held-out deliveries (when the runs evaluated as they
 trained, ``--set eval_every=4 --set eval_episodes=20``; else their training episodes'), mean
-over seeds, "not flat" when a seed gained 1 % or more.
+over seeds, "not flat" when a seed gained 1 % or more. ``--plan`` trains nothing: it measures
+each row for a few learning steps and prints what the runs still to train will cost in CPU hours
+(:mod:`policies.cost`).
 """
 
 import os
@@ -148,6 +150,33 @@ def run_commands(commands: list[list[str]], args, desc: str) -> list[str]:
     return report(outcomes)
 
 
+def print_plan(args) -> int:
+    """The CPU hours of the PPO runs still to train (:mod:`policies.cost`); the Phase I
+    checkpoints still to train are named, not priced (one per objective, shared by its rows)."""
+    from policies.cost import plan, plan_table
+
+    tasks = []
+    for seed in args.seeds:
+        for row in args.rows:
+            run = Path(args.runs) / row / f"seed{seed}"
+            if done_iterations(run) >= args.iterations:
+                continue
+            # The run's own flags, Phase I left out: the table trains each objective's encoder
+            # once for all its rows, so a run's set-up is not where that cost falls.
+            cmd = ["train", "--out", str(run), "--iterations", str(args.iterations)]
+            cmd += [*ROWS[row], "--seed", str(seed), *world_flags(args), "--set", "init=scratch"]
+            cmd += [f for item in args.set for f in ("--set", item)]
+            tasks.append(Task(f"{row}/seed{seed}", "policies.cli:timed_command", {"argv": cmd},
+                              str(run)))  # fmt: skip
+    print(plan_table(plan(tasks), os.cpu_count() or 1))
+    methods = sorted({phase1_of(row) for row in args.rows} - {""})
+    missing = [m for m in methods if not (ssl_dir(args) / m / "checkpoint.pt").is_file()]
+    if missing:
+        print(f"Phase I checkpoints still to train (not priced above): {', '.join(missing)}")
+    print("Not priced: the held-out evaluation of the table (scalecomm eval) after the runs.")
+    return 0
+
+
 @returns_code
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
@@ -172,11 +201,18 @@ def main(argv=None) -> int:
     parser.add_argument("--steps", type=count(1), default=300, help="held-out episode length")
     parser.add_argument("--train-ssl", action="store_true")
     parser.add_argument("--no-eval", action="store_true")
+    parser.add_argument(
+        "--plan", action="store_true",
+        help="train nothing: measure each row for a few learning steps and print what the runs "
+        "still to train will cost, in CPU hours (policies.cost)",
+    )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
     if "masked" in args.rows and "scalecomm" not in args.rows:
         args.rows.append("scalecomm")  # the masked row evaluates the scalecomm runs
     args.rows = [r for r in args.rows if r in ROWS]
+    if args.plan:
+        return print_plan(args)
     ensure_ssl(args)
     # seed-major order: every row gets its first seed before any row gets its second
     commands = [

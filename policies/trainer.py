@@ -497,7 +497,7 @@ def run_iteration(state, rng: np.random.Generator) -> dict[str, float]:
     from policies.evaluate import run_episodes, summarise
 
     cfg, policy, spec = state.cfg, state.policy, state.spec
-    wall = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.process_time()
     progress = state.iteration / max(cfg.iterations, 1)
     if cfg.anneal_lr:
         for g in state.optimizer.param_groups:
@@ -554,6 +554,9 @@ def run_iteration(state, rng: np.random.Generator) -> dict[str, float]:
     row["time/inference_s"] = ro.inference_seconds
     row["time/update_s"] = update_s
     row["time/iteration_s"] = seconds
+    # CPU seconds hold on a shared machine where wall seconds swing with the load: the cost a
+    # plan (policies.cost) and the grid's timing.csv count in.
+    row["time/cpu_s"] = time.process_time() - cpu
     return row
 
 

@@ -89,3 +89,19 @@ def test_the_table_runner_refuses_bad_input_in_one_line_and_starts_nothing(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error:") and message in err[0]
     assert not (tmp_path / "t").exists()
+
+
+def test_ppo_table_plan_prices_the_rows_left_and_trains_nothing(tmp_path, capsys):
+    """--plan measures each row a few learning steps and prints the CPU hours of the runs still
+    to train; a run already at --iterations is not priced; nothing is trained or written."""
+    runs = tmp_path / "table"
+    argv = ["--scenario", "decentralised", "--runs", str(runs), "--rows", "none", "scalecomm",
+            "--seeds", "0", "1", "--iterations", "3", "--plan"]  # fmt: skip
+    argv += [f for item in TINY_PPO for f in ("--set", item)]
+    table = _bench("ppo_table")
+    assert table.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| none | 2 | 6 |" in out and "| scalecomm | 2 | 6 |" in out  # runs, steps left
+    assert "CPU hours, 4 runs" in out
+    assert "Phase I checkpoints still to train (not priced above): scalecomm" in out
+    assert not runs.exists()

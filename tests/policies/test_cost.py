@@ -1,0 +1,83 @@
+"""A grid's plan (policies.cost): what the runs still to train will cost, before they run."""
+
+from __future__ import annotations
+
+import csv
+import importlib.util
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from policies.cost import RunCost, evaluations, measure, plan, plan_table, steps_done, task_config
+from policies.train_config import make_config
+
+ROOT = Path(__file__).resolve().parents[2]
+SETS = ["num_envs=4", "rollout_steps=8", "eval_episodes=2", "seq_len=4", "tensorboard=false"]
+
+
+def _figure_module():
+    spec = importlib.util.spec_from_file_location("marl_figure", ROOT / "bench" / "marl_figure.py")
+    figure = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(figure)
+    return figure
+
+
+def test_the_evaluations_left_are_the_ones_the_trainer_plays():
+    from policies.trainer import train
+
+    cfg = make_config("tj-easy", "none", overrides=[*SETS, "iterations=5", "eval_every=2"])
+    cfg = replace(cfg, progress=False)
+    played = sum(1 for row in train(cfg).history if "eval/success" in row)
+    assert played == evaluations(cfg, 0) == 3  # steps 2, 4 and the last, 5
+    assert evaluations(cfg, 4) == 1 and evaluations(cfg, 5) == 0
+    assert evaluations(replace(cfg, eval_every=0), 0) == 1  # the last step only
+    assert evaluations(replace(cfg, eval_episodes=0), 0) == 0
+
+
+def test_a_plan_prices_each_run_from_where_it_stopped_and_measures_each_config_once(tmp_path):
+    figure = _figure_module()
+    tasks = figure.grid_tasks(tmp_path, ["tj-easy"], ["none"], [0, 1], iterations=10, memory="gru")
+    tasks += figure.grid_tasks(tmp_path, ["tj-easy"], ["aecomm"], [0], iterations=10, memory="gru")
+    begun = Path(tasks[1].out)  # seed 1 of none: cut short after 4 learning steps
+    begun.mkdir(parents=True)
+    with open(begun / "progress.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(["iteration", "global_step"])
+        writer.writerows([[i, i * 8] for i in range(1, 5)])
+    assert steps_done(begun) == 4 and steps_done(tmp_path / "nowhere") == 0
+    measured = []
+
+    def fake(cfg):
+        measured.append(cfg.method)
+        return RunCost(setup_s=30.0, step_s=2.0, eval_s=60.0)
+
+    rows = plan(tasks, measure_cost=fake, progress=False)
+    assert sorted(measured) == ["aecomm", "none"]
+    none = next(r for r in rows if r.config == "tj-easy/none-gru")
+    cfg = task_config(tasks[0])
+    assert (none.runs, none.fresh, none.steps_left) == (2, 1, 10 + 6)
+    assert none.evals_left == evaluations(cfg, 0) + evaluations(cfg, 4)
+    assert none.cpu_hours == pytest.approx((30.0 + 16 * 2.0 + none.evals_left * 60.0) / 3600)
+    text = plan_table(rows, cores=2)
+    total = sum(r.cpu_hours for r in rows)
+    assert f"In all: {total:.1f} CPU hours, 3 runs; about {total / 2:.1f} hours on 2 cores" in text
+    assert "| tj-easy/aecomm-gru | 1 | 10 |" in text
+
+
+def test_measure_times_learning_steps_and_an_evaluation_in_cpu_seconds():
+    cfg = make_config("tj-easy", "aecomm", overrides=[*SETS, "iterations=50"])
+    cost = measure(cfg, steps=2)
+    assert cost.step_s > 0 and cost.eval_s > 0 and cost.setup_s >= 0
+    assert measure(replace(cfg, eval_episodes=0), steps=1).eval_s == 0.0
+
+
+def test_the_figure_plan_trains_nothing_and_prints_the_cost(tmp_path, capsys):
+    figure = _figure_module()
+    runs = tmp_path / "runs"
+    argv = ["--plan", "--runs", str(runs), "--envs", "tj-easy", "--methods", "none", "--seeds", "0"]
+    argv += ["--iterations", "3", "--no-progress", *(x for s in SETS for x in ("--set", s))]
+    assert figure.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| tj-easy/none-gru" in out and "CPU hours, 1 runs" in out
+    assert not runs.exists()
