@@ -86,8 +86,8 @@ class TrainConfig:
     epochs: int = 6
     """Passes over each rollout (the paper: 6)."""
     minibatch_size: int = 512
-    """Samples per gradient step: decision steps (feed-forward) or agent steps of whole sequence
-    chunks (recurrent)."""
+    """Decisions per gradient step: decision samples (feed-forward), or as many whole sequence
+    chunks as hold about this many decisions (recurrent, or minibatch_by "sequences")."""
     num_minibatches: int = 0
     """If > 0: split each epoch into this many minibatches instead (minibatch_size derived)."""
     minibatch_by: str = "samples"
@@ -128,7 +128,8 @@ class TrainConfig:
     aux_steps: int = 16
     """Steps of the rollout window an auxiliary loss sees per minibatch."""
     aux_copies: int = 8
-    """Copies of that window (all their agents)."""
+    """Copies of that window (all their agents); in sequence minibatches, at most this many of
+    the minibatch's chunks, each its whole length."""
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     """The policy network: memory (none / gru / lstm), sizes, shared or per-agent."""
     methods: MethodsConfig = field(default_factory=MethodsConfig)

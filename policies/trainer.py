@@ -49,9 +49,10 @@ TorchScript file the ROS agent runs, :mod:`policies.export`).
 
 from __future__ import annotations
 
+import math
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -236,9 +237,9 @@ class ChunkOutput:
     """What :func:`forward_chunks` computes for C chunks of L steps of all N agents."""
 
     logits: Tensor
-    """(L, C, N, A)."""
+    """(R, A): the rows ``picked`` (all L * C * N when None, in (step, chunk, agent) order)."""
     values: Tensor
-    """(L, C, N)."""
+    """(R,)."""
     aux: AuxBatch
     """The same rows as the auxiliary losses see them (no second encoder pass)."""
 
@@ -250,11 +251,14 @@ def forward_chunks(
     starts: np.ndarray,
     length: int,
     progress: float,
+    picked: Tensor | None = None,
 ) -> ChunkOutput:
     """C sequence chunks: copy ``copies[c]``, steps ``starts[c] .. starts[c] + L - 1``, all
     agents. One encoder pass over the L + 1 steps from ``start - 1`` (the peers' messages of a
     chunk's first step were sent the step before); the memory is replayed from the state the
-    rollout stored at each chunk's start (none without memory)."""
+    rollout stored at each chunk's start (none without memory). The policy and value heads run
+    on the rows of ``picked`` (L, C, N) only: where decisions are sparse (the warehouse, one
+    step in about 16) the other rows feed the memory and the auxiliary loss, not the loss."""
     C, N, L = len(copies), ro.obs.shape[2], length
     steps = torch.from_numpy(starts)[None, :] + torch.arange(-1, L)[:, None]  # (L + 1, C)
     cols = torch.from_numpy(copies)[None, :].expand(L + 1, C)
@@ -285,7 +289,14 @@ def forward_chunks(
             y, state = policy.remember(x[s], state, start[s], step_agent)
             ys.append(y)
         x = torch.stack(ys).reshape(L * C * N, -1)
-    logits, values = policy.heads(x, obs, now(u), peers, mask, receivers)
+    inputs = (x, obs, now(u), peers, mask, receivers)
+    if picked is not None:
+        rows = picked.reshape(-1)
+        inputs = tuple(t[rows] for t in inputs)
+    if inputs[0].shape[0]:
+        logits, values = policy.heads(*inputs)
+    else:  # no decision among these rows (an auxiliary window)
+        logits, values = x.new_zeros((0, 0)), x.new_zeros((0,))
 
     def shaped(t: Tensor) -> Tensor:
         return now(t).reshape(L, C, N, -1)
@@ -296,7 +307,7 @@ def forward_chunks(
         u=shaped(u), sent=sent[1:], agent=agents, own=torch.ones(N, dtype=torch.bool),
         progress=progress,
     )  # fmt: skip
-    return ChunkOutput(logits.reshape(L, C, N, -1), values.reshape(L, C, N), aux)
+    return ChunkOutput(logits, values, aux)
 
 
 def aux_window(
@@ -308,7 +319,19 @@ def aux_window(
     L, C = min(cfg.aux_steps, T), min(cfg.aux_copies, E)
     copies = rng.permutation(E)[:C]
     starts = np.full(C, int(rng.integers(0, T - L + 1)))
-    return forward_chunks(policy, ro, copies, starts, L, progress).aux
+    no_rows = torch.zeros((L, C, ro.actions.shape[2]), dtype=torch.bool)
+    return forward_chunks(policy, ro, copies, starts, L, progress, picked=no_rows).aux
+
+
+def first_copies(batch: AuxBatch, count: int) -> AuxBatch:
+    """The batch's first ``count`` copies (chunks). A sequence minibatch's auxiliary loss sees
+    at most ``aux_copies`` of its chunks: the contrastive losses cost the square of their batch,
+    which would otherwise grow with the minibatch (the chunks come shuffled: these are a random
+    draw)."""
+    if batch.obs.shape[1] <= count:
+        return batch
+    fields = ("obs", "present", "episode", "step", "h", "z", "u", "sent")
+    return replace(batch, **{name: getattr(batch, name)[:, :count] for name in fields})
 
 
 def aux_losses(policy: CommPolicy, batch: AuxBatch) -> tuple[Tensor, dict[str, float]]:
@@ -343,7 +366,12 @@ def minibatches(
     T, E, N = ro.actions.shape
     length = chunk_len(cfg)
     chunks = E * (T // length)
-    per = max(1, cfg.minibatch_size // (length * N))
+    # minibatch_size counts decisions here too: as many chunks as hold about that many. Counting
+    # agent steps instead gave the warehouse (a decision on one step in about 16) 16 times the
+    # gradient steps of its feed-forward update, each on a sixteenth of the decisions, and
+    # memory replays over batches of a few rows that cost their overhead, not their arithmetic.
+    per_chunk = len(s.index) / chunks
+    per = max(1, min(chunks, math.ceil(cfg.minibatch_size / per_chunk))) if per_chunk else chunks
     if cfg.num_minibatches:
         per = max(1, -(-chunks // cfg.num_minibatches))
     order = rng.permutation(chunks)
@@ -382,19 +410,20 @@ def minibatch_loss(
         length = chunk_len(cfg)
         per_copy = ro.actions.shape[0] // length
         copies, starts = mb // per_copy, (mb % per_copy) * length
-        out = forward_chunks(policy, ro, copies, starts, length, progress)
-        logits_all, values_all, aux_batch = out.logits, out.values, out.aux
         steps = starts[None, :] + np.arange(length)[:, None]
         cols = np.broadcast_to(copies[None, :], steps.shape)
         picked = s.trainable[steps, cols]  # (L, C, N)
         rows = torch.from_numpy(lookup[steps, cols][picked])
-        mask = torch.from_numpy(picked)
-        logits, values = logits_all[mask], values_all[mask]
-    logp_all, entropy = masked_log_probs(logits)
+        out = forward_chunks(
+            policy, ro, copies, starts, length, progress, picked=torch.from_numpy(picked)
+        )
+        logits, values = out.logits, out.values
+        aux_batch = first_copies(out.aux, cfg.aux_copies) if wants_aux else None
     if rows.numel() == 0:
         pg = v_loss = ent = torch.zeros(())
         kl = clipfrac = torch.zeros(())
     else:
+        logp_all, entropy = masked_log_probs(logits)
         new_logp = logp_all.gather(1, s.actions[rows, None])[:, 0]
         a = s.advantages[rows]
         if cfg.norm_adv and a.numel() > 1:

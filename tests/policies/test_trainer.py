@@ -241,3 +241,57 @@ def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, del
         logp, _ = masked_log_probs(logits)
         picked = logp.gather(1, actions[tuple(idx.T)][:, None])[:, 0]
         torch.testing.assert_close(picked, rollout_logp[tuple(idx.T)], atol=1e-5, rtol=1e-5)
+
+
+def test_a_warehouse_chunk_forward_on_its_decision_rows_gives_the_rollouts_probabilities():
+    """Where decisions are sparse the update runs the heads on the decision rows only; those
+    rows' log-probabilities are still the ones the rollout acted with (memory replayed)."""
+    from policies.checkpoint import build_policy
+    from policies.rollout import Runner, collect_rollout, masked_log_probs
+    from policies.trainer import first_copies, forward_chunks, trainable_samples
+
+    cfg = make_config("warehouse", "scalecomm", overrides=[*WAREHOUSE, "policy.memory=gru"])
+    policy = build_policy(cfg)
+    runner = Runner(cfg.spec(), cfg.spec().make(2, 3), policy)
+    ro = collect_rollout(runner, policy, 16, torch.Generator().manual_seed(0))
+    picked = torch.from_numpy(trainable_samples(ro, cfg).trainable)  # (T, E, N)
+    assert 0 < int(picked.sum()) < picked.numel()  # sparse: some steps are no decision
+    with torch.no_grad():
+        out = forward_chunks(policy, ro, np.arange(2), np.zeros(2, dtype=np.int64), 16, 0.0,
+                             picked=picked)  # fmt: skip
+        full = forward_chunks(policy, ro, np.arange(2), np.zeros(2, dtype=np.int64), 16, 0.0)
+    assert out.logits.shape[0] == int(picked.sum())
+    torch.testing.assert_close(out.logits, full.logits[picked.reshape(-1)])
+    logp, _ = masked_log_probs(out.logits)
+    actions = torch.as_tensor(ro.actions)[picked]
+    chosen = logp.gather(1, actions[:, None])[:, 0]
+    torch.testing.assert_close(chosen, torch.as_tensor(ro.logp)[picked], atol=1e-5, rtol=1e-5)
+    # the auxiliary loss sees at most aux_copies chunks (its cost grows with its batch squared)
+    one = first_copies(out.aux, 1)
+    assert one.u.shape[:2] == (16, 1) and one.episode.shape == (16, 1)
+    torch.testing.assert_close(one.z, out.aux.z[:, :1])
+    assert first_copies(out.aux, 2) is out.aux
+
+
+def test_sequence_minibatches_hold_about_minibatch_size_decisions():
+    """Recurrent minibatches count decisions, as feed-forward ones do: as many chunks as hold
+    about ``minibatch_size`` of them (a warehouse robot decides on about one step in 16), not
+    ``minibatch_size`` agent steps."""
+    from types import SimpleNamespace
+
+    from policies.trainer import minibatches
+
+    cfg = make_config("warehouse", "none", overrides=[*WAREHOUSE, "policy.memory=gru",
+                      "seq_len=32", "rollout_steps=512", "minibatch_size=512"])  # fmt: skip
+    T, E, N = 512, 32, 3
+    ro = SimpleNamespace(actions=np.zeros((T, E, N)))
+    chunks = E * T // 32
+    for decisions in (T * E * N // 16, T * E * N):
+        s = SimpleNamespace(index=np.zeros((decisions, 3)))
+        batches = minibatches(ro, s, cfg, np.random.default_rng(0))
+        assert sorted(np.concatenate(batches).tolist()) == list(range(chunks))  # each chunk once
+        per_chunk = decisions / chunks
+        sizes = [len(b) * per_chunk for b in batches[:-1]]
+        assert all(512 <= d < 512 + per_chunk for d in sizes)
+    none = minibatches(ro, SimpleNamespace(index=np.zeros((0, 3))), cfg, np.random.default_rng(0))
+    assert len(none) == 1  # no decision at all: one minibatch (the auxiliary loss's)
