@@ -11,6 +11,7 @@ trained policy of a checkpoint, and :func:`export_run` writes it as a TorchScrip
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,7 +181,11 @@ def run_phase1(state: TrainState, logger) -> None:
 
 def save_checkpoint(state: TrainState, path: str | Path) -> None:
     """``torch.save`` of a dict: format, config, init_info, policy and optimiser state,
-    iteration, global_step, history, command and the RNG states."""
+    iteration, global_step, history, command and the RNG states. Written beside and then
+    renamed over the last one: a run stopped while saving (a session's end kills its runs)
+    keeps its previous checkpoint instead of a truncated file that cannot resume."""
+    path = Path(path)
+    partial = path.with_name(path.name + ".partial")
     torch.save(
         {
             "format": CHECKPOINT_FORMAT,
@@ -196,8 +201,9 @@ def save_checkpoint(state: TrainState, path: str | Path) -> None:
             "torch_rng": state.torch_gen.get_state(),
             "numpy_rng": state.rng.bit_generator.state,
         },
-        path,
+        partial,
     )
+    os.replace(partial, path)
 
 
 def load_checkpoint(path: str | Path) -> dict:

@@ -295,3 +295,24 @@ def test_sequence_minibatches_hold_about_minibatch_size_decisions():
         assert all(512 <= d < 512 + per_chunk for d in sizes)
     none = minibatches(ro, SimpleNamespace(index=np.zeros((0, 3))), cfg, np.random.default_rng(0))
     assert len(none) == 1  # no decision at all: one minibatch (the auxiliary loss's)
+
+
+def test_a_run_stopped_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypatch):
+    """A session's end kills its runs wherever they are; one killed inside torch.save must still
+    resume from its previous checkpoint, not find a truncated file."""
+    from policies import checkpoint as ck
+
+    cfg = make_config("tj-easy", "none", overrides=[*TINY, "iterations=1"])
+    state = train(cfg, tmp_path)
+    path = tmp_path / "checkpoint.pt"
+
+    def killed_midway(obj, f, *args, **kwargs):
+        with open(f, "wb") as out:
+            out.write(b"\x80\x02trunc")  # the first bytes of a pickle, then the process died
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(ck.torch, "save", killed_midway)
+    state.iteration = 99
+    with pytest.raises(KeyboardInterrupt):
+        ck.save_checkpoint(state, path)
+    assert load_checkpoint(path)["iteration"] == 1
