@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import importlib.util
 from dataclasses import replace
 from pathlib import Path
 
@@ -11,16 +10,13 @@ import pytest
 
 from policies.cost import RunCost, evaluations, measure, plan, plan_table, steps_done, task_config
 from policies.train_config import make_config
+from tests.bench_scripts import bench_module
 
-ROOT = Path(__file__).resolve().parents[2]
 SETS = ["num_envs=4", "rollout_steps=8", "eval_episodes=2", "seq_len=4", "tensorboard=false"]
 
 
 def _figure_module():
-    spec = importlib.util.spec_from_file_location("marl_figure", ROOT / "bench" / "marl_figure.py")
-    figure = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(figure)
-    return figure
+    return bench_module("marl_figure")
 
 
 def test_the_evaluations_left_are_the_ones_the_trainer_plays():

@@ -4,13 +4,12 @@ reference rows and the paired comparisons."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
-from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import bench_module
+
 TINY_SSL = ["epochs=1", "steps_per_epoch=2", "batch_size=48", "data.episodes=2",
             "data.eval_episodes=2", "data.world.episode_steps=10"]  # fmt: skip
 TINY_PPO = ["num_envs=2", "rollout_steps=16", "epochs=1", "minibatch_size=32", "aux_steps=4",
@@ -18,10 +17,7 @@ TINY_PPO = ["num_envs=2", "rollout_steps=16", "epochs=1", "minibatch_size=32", "
 
 
 def _bench(name: str):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "bench" / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_module(name)
 
 
 def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys):

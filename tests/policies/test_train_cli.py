@@ -4,7 +4,6 @@ from runs, the figure's runner, and bad input (one ``error:`` line, exit 2, noth
 from __future__ import annotations
 
 import csv
-import importlib.util
 import math
 from pathlib import Path
 
@@ -14,6 +13,7 @@ import torch
 from policies.cli import figure_main, train_main
 from policies.figure import final_scores, load_runs, table
 from sim_world.stats import mean_ci
+from tests.bench_scripts import bench_module
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[2]
@@ -153,10 +153,7 @@ def test_the_scalecomm_command_dispatches_train_and_figure(capsys):
 
 
 def _figure_module():
-    spec = importlib.util.spec_from_file_location("marl_figure", ROOT / "bench" / "marl_figure.py")
-    figure = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(figure)
-    return figure
+    return bench_module("marl_figure")
 
 
 def test_figure_runner_trains_the_matrix_as_one_grid_and_resumes(tmp_path):
@@ -308,9 +305,7 @@ def test_the_former_figure_comparison_tests_distributions_and_leaves_unfinished_
 ):
     """bench/former_figure.py: our finished seeds beside the former figure's five, both means with
     t intervals, Welch's and Mann-Whitney's p; a seed still training is named and left out."""
-    spec = importlib.util.spec_from_file_location("former", ROOT / "bench" / "former_figure.py")
-    former = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(former)
+    former = bench_module("former_figure")
     old = former.FORMER["pp-7x7"]["aecomm-dial"]  # 28.3, 17.6, 8.9, 7.7, 25.9
     for seed, value in enumerate([3.0, 5.0, 4.0]):
         _fake_run(tmp_path, "pp-7x7", "aecomm-dial", seed, [value] * 3, "return")
@@ -332,9 +327,7 @@ def test_the_former_figure_comparison_tests_distributions_and_leaves_unfinished_
 def test_the_former_figure_comparison_sets_roots_side_by_side_with_their_settings(tmp_path):
     """Several roots: one row per root, named with the message timing and own message its runs
     were made with; --plot draws each root's curve beside the former's final score."""
-    spec = importlib.util.spec_from_file_location("former", ROOT / "bench" / "former_figure.py")
-    former = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(former)
+    former = bench_module("former_figure")
     as_merged, as_former = tmp_path / "merged", tmp_path / "as_former"
     for seed, value in enumerate([3.0, 4.0]):
         _fake_run(as_merged, "pp-7x7", "aecomm", seed, [value] * 3, "return")

@@ -3,17 +3,11 @@ while one of two hosts was shutting down once reported a -50 % "growth"."""
 
 from __future__ import annotations
 
-import importlib.util
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parents[2]
+from tests.bench_scripts import bench_module
 
 
 def _ros_loop():
-    spec = importlib.util.spec_from_file_location("ros_loop", ROOT / "bench" / "ros_loop.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return bench_module("ros_loop")
 
 
 def test_only_samples_of_every_agent_process_count():
