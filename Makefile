@@ -19,7 +19,7 @@ MSG_FILES := $(wildcard msg_schemas/msg/*.msg) msg_schemas/CMakeLists.txt msg_sc
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
 
-.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables bench-shared-queue bench-marl soak lint format clean
+.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables plan-tables bench-shared-queue bench-marl plan-marl soak lint format clean
 
 setup: $(STAMP) $(MSG_STAMP) browser
 
@@ -93,12 +93,18 @@ bench-ppo: setup
 # communication method, feed-forward and recurrent, with the reference rows (auction, planner),
 # 3 seeds x 20 held-out worlds, 64 iterations (4x the table above). The table's "last-quarter
 # gain" column says whether a row converged; run again with a larger --iterations to train on
-# from the checkpoints. About 30 CPU hours here (17 CPU-s an iteration on small, about twice
-# that on medium); on a Ray cluster add --ray-address HEAD_IP:6379 to each line.
+# from the checkpoints. `make plan-tables` prices what is left in CPU hours (each row measured
+# for two learning steps: minutes); on a Ray cluster add --ray-address HEAD_IP:6379 to each line.
 TABLE_ROWS = none scalecomm dial aecomm cacl none-gru scalecomm-gru dial-gru aecomm-gru cacl-gru
+TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --iterations 64 --rows $(TABLE_ROWS)
+TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --iterations 64 --rows $(TABLE_ROWS)
 bench-tables: setup
-	$(PY) bench/ppo_table.py --scenario decentralised --layout small --runs runs/tables_small --iterations 64 --rows $(TABLE_ROWS) --backend ray --train-ssl
-	$(PY) bench/ppo_table.py --scenario decentralised --layout medium --runs runs/tables_medium --iterations 64 --rows $(TABLE_ROWS) --backend ray --train-ssl
+	$(PY) bench/ppo_table.py $(TABLES_SMALL) --backend ray --train-ssl
+	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --backend ray --train-ssl
+
+plan-tables: setup
+	$(PY) bench/ppo_table.py $(TABLES_SMALL) --plan
+	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --plan
 
 # Both tables on the shared-queue world (the first world; BENCHMARKS.md keeps its tables).
 bench-shared-queue: setup
@@ -106,10 +112,14 @@ bench-shared-queue: setup
 	$(PY) bench/ppo_table.py --scenario shared-queue --runs runs/ppo_table_shared --train-ssl
 
 # The paper's benchmark figure at the sources' budgets: Traffic-Junction, Predator-Prey, Find-Goal
-# x 6 communication methods x 5 seeds, recurrent, 6.1 M env steps a run (about 150 CPU hours:
-# days on 2 cores, a run's time on a Ray cluster with --ray-address; resumes where it stopped).
+# x 6 communication methods x 5 seeds, recurrent, 6.1 M env steps a run (`make plan-marl` prices
+# what is left: about 80 CPU hours from nothing, days on 2 cores, a run's time on a Ray cluster
+# with --ray-address; resumes where it stopped).
 bench-marl: setup
 	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --out docs/marl_benchmarks.png --table runs/figure/table.md
+
+plan-marl: setup
+	$(PY) bench/marl_figure.py --runs runs/figure --plan
 
 lint: setup
 	$(PY) -m ruff check .

@@ -65,7 +65,11 @@ NOT_RUN = {  # command prefix -> why it is not run here
     "make bench-repr": "a benchmark of about an hour (bench/, figures in BENCHMARKS.md)",
     "make bench-ppo": "a benchmark of several hours (bench/, figures in BENCHMARKS.md)",
     "make bench-marl": "a benchmark of days on 2 cores (bench/, figures in docs/marl.md)",
-    "make bench-tables": "a benchmark of about 30 CPU hours (bench/, figures in BENCHMARKS.md)",
+    "make bench-tables": "a benchmark of tens of CPU hours (bench/, figures in BENCHMARKS.md)",
+    "make plan-": (
+        "measures every config of a benchmark for minutes; tests/policies/test_cost.py and "
+        "test_tables_smoke.py run one-config plans of both runners"
+    ),
     "tensorboard --logdir": "a web server that runs until it is stopped",
     "scalecomm train --help": "prints the usage (tests/policies/test_train_cli.py checks it)",
     "ray start": "starts Ray cluster daemons on a head and worker nodes",
