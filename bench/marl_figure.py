@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from policies.benchmarks import FIGURE_ENVS, MEMORY, SEEDS, matrix, run_dir  # noqa: E402
 from policies.cli import OneLineParser, figure_main, parse, returns_code  # noqa: E402
-from policies.cost import plan, plan_table  # noqa: E402
+from policies.cost import plan, plan_table, spent_line  # noqa: E402
 from policies.grid import (  # noqa: E402
     RESULT_FILE,
     Task,
@@ -127,6 +127,7 @@ def main(argv=None) -> int:
     record_timing(timing, tasks, outcomes)
     hours, trained = cpu_hours(timing)
     print(f"figure: {trained} runs trained, {hours:.2f} CPU hours in all ({timing})")
+    print(spent_line(runs))
     failures = report(outcomes)
     for line in failures:
         print(line, file=sys.stderr)

@@ -147,6 +147,9 @@ def run_commands(commands: list[list[str]], args, desc: str) -> list[str]:
     record_timing(timing, tasks, outcomes)
     hours, trained = cpu_hours(timing)
     print(f"table: {trained} runs trained, {hours:.2f} CPU hours in all ({timing})", flush=True)
+    from policies.cost import spent_line
+
+    print(spent_line(args.runs), flush=True)
     return report(outcomes)
 
 

@@ -83,6 +83,31 @@ def steps_done(out: str | Path) -> int:
         return max(sum(1 for _ in f) - 1, 0)
 
 
+def spent(root: str | Path) -> tuple[float, int, int]:
+    """(CPU hours, runs, runs with uncounted steps) of every learning step recorded under
+    ``root``: the sum of each run's ``progress.csv`` ``time/cpu_s``, over every session a run
+    spanned (a grid's ``timing.csv`` holds only the stretches that finished inside one call, so
+    runs resumed across sessions go short there). Steps logged before the column existed are
+    not counted; the third number says how many runs have such steps."""
+    from policies.learning_curves import read_csv
+
+    seconds, runs, partial = 0.0, 0, 0
+    for path in sorted(Path(root).rglob("progress.csv")):
+        cpu = [row.get("time/cpu_s", float("nan")) for row in read_csv(path)]
+        counted = [c for c in cpu if c == c]  # NaN: a step from before the column
+        seconds += sum(counted)
+        runs += 1
+        partial += len(counted) < len(cpu)
+    return seconds / 3600.0, runs, partial
+
+
+def spent_line(root: str | Path) -> str:
+    """One line for a grid's report: what its learning steps cost, every session's."""
+    hours, runs, partial = spent(root)
+    note = f" ({partial} with steps from before the count began, not counted)" if partial else ""
+    return f"learning steps under {root}: {hours:.2f} CPU hours over {runs} runs{note}"
+
+
 def measure(cfg: TrainConfig, steps: int = 1) -> RunCost:
     """Train ``cfg`` here for 1 + ``steps`` learning steps (no evaluation, nothing written),
     then play one of its evaluations; the first step (warm-up: first allocations, caches) is

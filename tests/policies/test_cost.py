@@ -77,3 +77,25 @@ def test_the_figure_plan_trains_nothing_and_prints_the_cost(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| tj-easy/none-gru" in out and "CPU hours, 1 runs" in out
     assert not runs.exists()
+
+
+def test_what_a_grid_spent_sums_every_sessions_steps_and_names_the_uncounted(tmp_path):
+    from policies.cost import spent, spent_line
+
+    def run(name, rows):
+        folder = tmp_path / name / "seed0"
+        folder.mkdir(parents=True)
+        with open(folder / "progress.csv", "w", newline="") as f:
+            writer = csv.DictWriter(f, ["iteration", "time/cpu_s"])
+            writer.writeheader()
+            writer.writerows(rows)
+
+    # two sessions of one run (the second resumed it), and a run begun before the column
+    run("a", [{"iteration": 1, "time/cpu_s": 1.5}, {"iteration": 2, "time/cpu_s": 2.5}])
+    run("b", [{"iteration": 1, "time/cpu_s": ""}, {"iteration": 2, "time/cpu_s": 3.0}])
+    hours, runs, partial = spent(tmp_path)
+    assert hours == pytest.approx(7.0 / 3600) and (runs, partial) == (2, 1)
+    assert "0.00 CPU hours over 2 runs (1 with steps from before the count began" in spent_line(
+        tmp_path
+    )
+    assert spent(tmp_path / "nothing") == (0.0, 0, 0)

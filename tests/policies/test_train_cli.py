@@ -207,6 +207,7 @@ def test_a_figure_run_cut_short_resumes_to_its_budget_and_says_when_other_code_b
         captured.err
     )
     assert "CPU hours in all" in captured.out
+    assert f"learning steps under {tmp_path}:" in captured.out and "over 1 runs" in captured.out
     done = torch.load(out / "checkpoint.pt", weights_only=False)
     assert done["iteration"] == 2 and done["revisions"][0] == [0, "0123456789abcdef-older"]
     assert len(done["revisions"]) == 2 and done["revisions"][1][0] == 1
