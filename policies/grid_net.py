@@ -86,6 +86,8 @@ class GridBody(nn.Module):
         ids = num_agents if cfg.agent_id else 0
         self.register_buffer("agent_ids", torch.eye(num_agents), persistent=False)
         self.reads_own = uses_messages and cfg.own_message
+        self.memory_at_decisions = False
+        """Every step an agent is in is one of its decisions: the memory steps every step."""
         own = message_dim if self.reads_own else 0
         self.trunk = nn.Linear(cfg.hidden + cfg.reader + own + ids, cfg.trunk)
         self.context_dim = cfg.trunk
@@ -97,6 +99,10 @@ class GridBody(nn.Module):
 
     def features(self, obs: Tensor) -> Tuple[Tensor, Tensor]:  # noqa: UP006
         return self.encoder.features(obs)
+
+    def decides(self, obs: Tensor) -> Tensor:
+        """(B,) bool: every row (see ``memory_at_decisions``)."""
+        return torch.ones(obs.shape[0], dtype=torch.bool)
 
     def context(
         self,

@@ -16,6 +16,16 @@ these same pieces):
 4. ``context`` -> memory -> ``heads``: action logits and value from ``x = context(z, o, peers)``
    and the memory's ``y``; the task bias of the warehouse reads ``normalize(u)``, the robot's own
    message.
+
+When the memory steps: on the warehouse, at the robot's decisions only (``body.decides(o)``: idle,
+with a valid slot; the body reads it off the observation, so the exported file and the ROS agent
+need nothing more); between them its state is held (zeroed where a trajectory starts). A robot
+decides on about one step in 16, and its actions in between have no effect: the memory is a
+memory over its decisions, as in macro-action MARL (Xiao, Hoffman and Amato 2019, "Macro-Action-
+Based Deep Multi-Agent Reinforcement Learning": each agent's recurrent state is updated when its
+macro-action ends). It lets the update replay sequences of decisions, at about the cost of the
+feed-forward update, instead of every step of a chunk. On the grids every step an agent is in is
+one of its decisions, and the memory steps every step.
 """
 
 from __future__ import annotations
@@ -136,9 +146,22 @@ class AgentNet(nn.Module):
     ) -> Tuple[Tensor, Tensor, Tensor]:  # noqa: UP006
         """(logits, value, new state) of one step."""
         x = self.context(z, obs, u, peers, peer_mask, agent)
-        y, state = self.memory(x, state, start)
+        y, state = self.step_memory(x, obs, state, start)
         logits, value = self.heads(y, obs, u, peers, peer_mask)
         return logits, value, state
+
+    def step_memory(
+        self, x: Tensor, obs: Tensor, state: Tensor, start: Tensor
+    ) -> Tuple[Tensor, Tensor]:  # noqa: UP006
+        """(y, new state) of one memory step of rows ``obs``: where the body says a row does not
+        decide (the warehouse between a robot's decisions) its state is held, zeroed where its
+        trajectory starts; ``y`` is the stepped memory's either way (a step that decides
+        nothing has no loss)."""
+        y, new_state = self.memory(x, state, start)
+        if self.memory.state_dim > 0 and self.body.memory_at_decisions:
+            held = state * (~start).unsqueeze(-1).to(state.dtype)
+            new_state = torch.where(self.body.decides(obs).unsqueeze(-1), new_state, held)
+        return y, new_state
 
 
 def _take(x: Tensor | None, idx: Tensor | None) -> Tensor | None:
@@ -200,6 +223,9 @@ class CommPolicy(nn.Module):
         self.message_delay = int(methods.comm.delay)
         """1: peers' messages of the previous step are read; 0: of this step (grids only)."""
         self.state_dim = self.nets[0].memory.state_dim
+        self.memory_at_decisions = bool(self.state_dim and self.nets[0].body.memory_at_decisions)
+        """The memory steps at decisions only (:meth:`AgentNet.step_memory`): the update replays
+        sequences of decisions (:func:`policies.trainer.forward_decision_chunks`)."""
         self.register_buffer("peers", peer_table(spec.num_agents), persistent=False)
 
     @staticmethod
@@ -295,11 +321,20 @@ class CommPolicy(nn.Module):
         )[0]  # fmt: skip
 
     def remember(
-        self, x: Tensor, state: Tensor, start: Tensor, agent: Tensor
+        self, x: Tensor, state: Tensor, start: Tensor, agent: Tensor, obs: Tensor | None = None
     ) -> tuple[Tensor, Tensor]:
-        """(y, new state) of one memory step."""
+        """(y, new state) of one memory step of rows observing ``obs``
+        (:meth:`AgentNet.step_memory`); with ``obs`` None every row steps (rows known to be
+        decisions)."""
+        if obs is None:
+            return self.route(
+                agent, lambda net, i: net.memory(_take(x, i), _take(state, i), _take(start, i))
+            )
         return self.route(
-            agent, lambda net, i: net.memory(_take(x, i), _take(state, i), _take(start, i))
+            agent,
+            lambda net, i: net.step_memory(
+                _take(x, i), _take(obs, i), _take(state, i), _take(start, i)
+            ),
         )
 
     def heads(

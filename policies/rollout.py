@@ -10,7 +10,9 @@ t - 1 and the copy's episode did not end in between (a copy's first step reads n
 IC3Net's communication passes do, from the peers present at t.
 
 Memory: each agent's state is carried from step to step and zeroed where its trajectory starts
-(the step after its ``agent_done``: a new episode, a new car in a Traffic-Junction slot).
+(the step after its ``agent_done``: a new episode, a new car in a Traffic-Junction slot); a
+warehouse robot's memory steps at its decisions only (:meth:`policies.policy.AgentNet.
+step_memory`).
 """
 
 from __future__ import annotations
@@ -147,7 +149,7 @@ def policy_step(
         logits, values, new_state = net.decide(flat, z, u, peers, peer_mask, agent, state, start)
     else:
         x = policy.context(z, flat, u, peers, peer_mask, agent)
-        y, new_state = policy.remember(x, state, start, agent)
+        y, new_state = policy.remember(x, state, start, agent, flat)
         logits, values = policy.heads(y, flat, u, peers, peer_mask, agent)
     return StepOutput(
         logits.reshape(E, N, -1),

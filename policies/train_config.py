@@ -97,7 +97,8 @@ class TrainConfig:
     memory always sequences."""
     seq_len: int = 32
     """Steps per sequence chunk (the memory is replayed from the rollout's stored state at the
-    chunk's start; rollout_steps must be a multiple)."""
+    chunk's start; rollout_steps must be a multiple). A memory that steps at decisions only (the
+    warehouse's) replays chunks of this many of one robot's decisions instead."""
     lr: float = 1e-3
     """Adam learning rate."""
     anneal_lr: bool = True

@@ -35,7 +35,10 @@ Definitions (the paper leaves them open; these are ours):
   ``seq_len`` steps of a copy (all its agents) from the memory state the rollout stored at the
   chunk's start (CleanRL's ``ppo_atari_lstm.py`` replays whole rollouts from the rollout's
   initial state; chunks are the same with more, shorter sequences per minibatch), zeroing the
-  state where a trajectory starts.
+  state where a trajectory starts. A memory that steps at decisions only (the warehouse's,
+  :meth:`~policies.policy.AgentNet.step_memory`) replays chunks of ``seq_len`` consecutive
+  decisions of one agent instead (:func:`forward_decision_chunks`): the steps between them do
+  not touch it, so they are not sensed.
 * **auxiliary losses**: each minibatch, the method's loss (:meth:`~policies.methods.base.
   CommMethod.aux_loss`) on a window of ``aux_steps`` consecutive steps of ``aux_copies`` copies.
   A per-agent policy computes it once per agent, with the other agents' messages detached.
@@ -281,12 +284,13 @@ def forward_chunks(
     x = policy.context(now(z), obs, now(u), peers, mask, receivers)
     if policy.state_dim:
         x = x.reshape(L, C * N, -1)
+        step_obs = obs.reshape(L, C * N, -1)
         state = ro.state[steps[1], cols[1]].reshape(C * N, -1)
         start = ro.start[steps[1:], cols[1:]].reshape(L, C * N)
         step_agent = agents.repeat(C)
         ys = []
         for s in range(L):
-            y, state = policy.remember(x[s], state, start[s], step_agent)
+            y, state = policy.remember(x[s], state, start[s], step_agent, step_obs[s])
             ys.append(y)
         x = torch.stack(ys).reshape(L * C * N, -1)
     inputs = (x, obs, now(u), peers, mask, receivers)
@@ -308,6 +312,66 @@ def forward_chunks(
         progress=progress,
     )  # fmt: skip
     return ChunkOutput(logits, values, aux)
+
+
+def decision_chunks(s: Samples, length: int) -> np.ndarray:
+    """(C, L) sample ids: each agent column's (copy, agent) decisions in time order, cut into
+    chunks of ``length`` (a column's last chunk padded with -1).
+
+    A column's trainable decisions are all its decisions but the trailing ones whose return
+    the rollout does not complete (:func:`smdp_gae`), so no chunk skips a decision."""
+    N = s.trainable.shape[2]
+    column = s.index[:, 1] * N + s.index[:, 2]
+    order = np.lexsort((s.index[:, 0], column))
+    col = column[order]
+    new_col = np.r_[True, col[1:] != col[:-1]]
+    first = np.maximum.accumulate(np.where(new_col, np.arange(len(col)), 0))
+    pos = np.arange(len(col)) - first
+    chunk = np.cumsum(new_col | (pos % length == 0)) - 1
+    table = np.full((int(chunk[-1]) + 1 if len(chunk) else 0, length), -1, dtype=np.int64)
+    table[chunk, pos % length] = order
+    return table
+
+
+def forward_decision_chunks(
+    policy: CommPolicy, ro: Rollout, s: Samples, table: np.ndarray, started: Tensor
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(logits (B, A), values (B,), sample ids (B,)) of the decision chunks ``table`` (C, L)
+    of :func:`decision_chunks`, for a memory that steps at decisions only. Each decision is
+    sensed with its peers' messages as a feed-forward sample is (:func:`forward_samples`); the
+    memory is replayed over each chunk from the state the rollout stored before its first
+    decision, zeroed where a trajectory started since the chunk's previous decision
+    (``started``: (T, E, N) running count of trajectory starts). Rows come position-major."""
+    # Longest chunks first: the chunks still running at position p are then the first
+    # ``live[p]``, as in a packed sequence, and each position is one contiguous block of rows.
+    table = table[np.argsort(-(table >= 0).sum(axis=1), kind="stable")]
+    table = table[:, (table >= 0).any(axis=0)]
+    live = (table >= 0).sum(axis=0)
+    rows = np.concatenate([table[: live[p], p] for p in range(table.shape[1])])
+    idx = s.index[rows]
+    t, e, i = (torch.from_numpy(idx[:, c]) for c in range(3))
+    obs = ro.obs[t + 1, e, i]
+    _, z, u = policy.sense(obs, i)
+    peers, mask = _peer_messages(policy, ro, t, e, i)
+    x = policy.context(z, obs, u, peers, mask, i)
+    begin = np.r_[0, np.cumsum(live)]
+    first = slice(0, int(live[0]))
+    state = ro.state[t[first], e[first], i[first]]
+    ys, prev_t = [], t[first]
+    for p in range(table.shape[1]):
+        block = slice(int(begin[p]), int(begin[p + 1]))
+        tp, ep, ip = t[block], e[block], i[block]
+        if p == 0:
+            start = ro.start[tp, ep, ip]
+        else:  # a trajectory started after the previous decision, up to and with this one
+            prev = prev_t[: int(live[p])]
+            start = started[tp, ep, ip] > started[prev, ep, ip]
+            state = state[: int(live[p])]
+        y, state = policy.remember(x[block], state, start, ip)
+        ys.append(y)
+        prev_t = tp
+    logits, values = policy.heads(torch.cat(ys), obs, u, peers, mask, i)
+    return logits, values, torch.from_numpy(rows)
 
 
 def aux_window(
@@ -352,10 +416,22 @@ def aux_losses(policy: CommPolicy, batch: AuxBatch) -> tuple[Tensor, dict[str, f
 
 
 def minibatches(
-    ro: Rollout, s: Samples, cfg: TrainConfig, rng: np.random.Generator
+    ro: Rollout,
+    s: Samples,
+    cfg: TrainConfig,
+    rng: np.random.Generator,
+    chunks: np.ndarray | None = None,
 ) -> list[np.ndarray]:
-    """One epoch's minibatches: sample indices, or chunk ids (memory, or ``minibatch_by``
-    "sequences")."""
+    """One epoch's minibatches: sample indices, chunk ids (memory, or ``minibatch_by``
+    "sequences"), or rows of the decision chunks ``chunks`` (a memory stepping at decisions)."""
+    if chunks is not None:
+        count = len(chunks)
+        per_chunk = len(s.index) / max(count, 1)
+        per = max(1, math.ceil(cfg.minibatch_size / per_chunk)) if per_chunk else max(count, 1)
+        if cfg.num_minibatches:
+            per = max(1, -(-count // cfg.num_minibatches))
+        order = rng.permutation(count)
+        return [order[i : i + per] for i in range(0, count, per)]
     if not by_sequences(cfg):
         count = len(s.index)
         size = cfg.minibatch_size
@@ -399,10 +475,17 @@ def minibatch_loss(
     progress: float,
     rng: np.random.Generator,
     lookup: np.ndarray | None,
+    chunks: tuple[np.ndarray, Tensor] | None = None,
 ) -> tuple[Tensor, dict[str, float]]:
-    """PPO loss (clipped policy, entropy, value) + the auxiliary loss of minibatch ``mb``."""
+    """PPO loss (clipped policy, entropy, value) + the auxiliary loss of minibatch ``mb``;
+    ``chunks``: the decision chunks and the running count of trajectory starts, for a memory
+    that steps at decisions only (``mb`` then picks chunks)."""
     wants_aux = any(m.has_aux for m in policy.methods)
-    if not by_sequences(cfg):
+    if chunks is not None:
+        table, started = chunks
+        logits, values, rows = forward_decision_chunks(policy, ro, s, table[mb], started)
+        aux_batch = aux_window(policy, ro, cfg, progress, rng) if wants_aux else None
+    elif not by_sequences(cfg):
         logits, values = forward_samples(policy, ro, s.index[mb])
         rows = torch.from_numpy(mb)
         aux_batch = aux_window(policy, ro, cfg, progress, rng) if wants_aux else None
@@ -456,6 +539,22 @@ def parameter_groups(policy: CommPolicy, cfg: TrainConfig) -> list[list[torch.nn
     return [g for g in groups if g]
 
 
+def replay_tables(
+    policy: CommPolicy, ro: Rollout, s: Samples, cfg: TrainConfig
+) -> tuple[np.ndarray | None, tuple[np.ndarray, Tensor] | None]:
+    """What the minibatches index: (the sample id of each (t, copy, agent), for sequence
+    chunks; the decision chunks and the running count of trajectory starts, for a memory that
+    steps at decisions only); None where the update does not replay that way."""
+    if cfg.recurrent and policy.memory_at_decisions:
+        started = torch.from_numpy(np.cumsum(ro.start.numpy(), axis=0, dtype=np.int32))
+        return None, (decision_chunks(s, cfg.seq_len), started)
+    if not by_sequences(cfg):
+        return None, None
+    lookup = np.full(s.trainable.shape, -1, dtype=np.int64)
+    lookup[tuple(s.index.T)] = np.arange(len(s.index))
+    return lookup, None
+
+
 def update(
     policy: CommPolicy,
     optimizer: torch.optim.Optimizer,
@@ -466,17 +565,14 @@ def update(
 ) -> dict[str, float]:
     """PPO epochs over the rollout's trainable decision steps; returns the mean logs."""
     s = trainable_samples(ro, cfg)
-    lookup = None
-    if by_sequences(cfg):
-        lookup = np.full(s.trainable.shape, -1, dtype=np.int64)
-        lookup[tuple(s.index.T)] = np.arange(len(s.index))
+    lookup, chunks = replay_tables(policy, ro, s, cfg)
     groups = parameter_groups(policy, cfg)
     sums: dict[str, float] = {}
     count = 0
     stop = False
     for _ in range(cfg.epochs):
-        for mb in minibatches(ro, s, cfg, rng):
-            loss, logs = minibatch_loss(policy, ro, s, mb, cfg, progress, rng, lookup)
+        for mb in minibatches(ro, s, cfg, rng, None if chunks is None else chunks[0]):
+            loss, logs = minibatch_loss(policy, ro, s, mb, cfg, progress, rng, lookup, chunks)
             if not loss.requires_grad:  # nothing to learn from here (no decision, no aux loss)
                 continue
             optimizer.zero_grad(set_to_none=True)

@@ -102,6 +102,12 @@ class WarehouseBody(nn.Module):
         self.num_slots = layout.num_candidates
         self.n_task = layout.n_task
         self.self_end, self.tasks_end, self.mask_end, self.flat_size = layout.offsets
+        self.idle_index = (
+            layout.self_index("phase_idle") if "phase_idle" in layout.self_fields else -1
+        )
+        self.memory_at_decisions = self.idle_index >= 0
+        """The memory steps at the robot's decisions only (:meth:`decides`); a layout without
+        the ``phase_idle`` feature cannot tell them, and its memory steps every step."""
         self.use_comm = uses_messages
         self.reads_own = False  # the own message enters through the task bias instead
         self.use_task_bias = cfg.task_bias
@@ -165,6 +171,12 @@ class WarehouseBody(nn.Module):
         """(tau (B, K, n_task), valid (B, K) bool) of flat observations."""
         tasks = obs[:, self.self_end : self.tasks_end].reshape(-1, self.num_slots, self.n_task)
         return tasks, obs[:, self.tasks_end : self.mask_end] > 0.5
+
+    def decides(self, obs: Tensor) -> Tensor:
+        """(B,) bool: the robot decides at this observation (idle, with a valid slot: the world's
+        ``decision_mask``), read off the flat observation."""
+        idle = obs[:, self.idle_index] > 0.5
+        return idle & (obs[:, self.tasks_end : self.mask_end].amax(dim=-1) > 0.5)
 
     def task_context(self, z: Tensor, tasks: Tensor, valid: Tensor) -> Tensor:
         """c (B, d_v); masked slots get alpha = 0, no valid slot gives c = 0."""

@@ -49,6 +49,6 @@ def step(policy, obs, peers, mask, agent=None, state=None, start=None):
     sent = policy.transmit(u, agent, None, execute=True)
     read = policy.read(peers, agent)
     x = policy.context(z, obs, u, read, mask, agent)
-    y, state = policy.remember(x, state, start, agent)
+    y, state = policy.remember(x, state, start, agent, obs)
     logits, value = policy.heads(y, obs, u, read, mask, agent)
     return logits, value, sent, state

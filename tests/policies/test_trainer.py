@@ -273,6 +273,66 @@ def test_a_warehouse_chunk_forward_on_its_decision_rows_gives_the_rollouts_proba
     assert first_copies(out.aux, 2) is out.aux
 
 
+def test_a_warehouse_memory_steps_at_the_robots_decisions_only():
+    """Between a robot's decisions its memory is held (zeroed where an episode starts); the
+    policy tells the decisions from the observation exactly as the world does."""
+    from policies.checkpoint import build_policy
+    from policies.rollout import Runner, collect_rollout
+
+    cfg = make_config("warehouse", "scalecomm", overrides=[*WAREHOUSE, "policy.memory=gru"])
+    policy = build_policy(cfg)
+    assert policy.memory_at_decisions
+    runner = Runner(cfg.spec(), cfg.spec().make(2, 3), policy)
+    ro = collect_rollout(runner, policy, 30, torch.Generator().manual_seed(0))
+    acting, start = torch.as_tensor(ro.acting), ro.start
+    body = policy.nets[0].body
+    for t in range(30):
+        assert torch.equal(body.decides(ro.obs[t + 1].reshape(6, -1)), acting[t].reshape(6))
+    held = ~acting[:-1] & ~start[:-1]
+    assert held.any() and acting.any() and start[1:].any()  # episodes end inside the rollout
+    torch.testing.assert_close(ro.state[1:][held], ro.state[:-1][held], rtol=0, atol=0)
+    zeroed = start[:-1] & ~acting[:-1]  # (every robot is idle when an episode starts, so rare)
+    assert ro.state[1:][zeroed].abs().sum() == 0
+    stepped = acting[:-1]
+    assert (ro.state[1:][stepped] - ro.state[:-1][stepped]).abs().sum(-1).min() > 0
+
+
+@pytest.mark.parametrize("method", ["scalecomm", "dial", "cacl"])
+def test_decision_chunks_replay_the_rollouts_probabilities(method):
+    """A memory stepping at decisions is replayed over chunks of one robot's decisions (2 here,
+    so state crosses chunks through the rollout's stored states, and episodes end between
+    decisions): every trainable decision once, with the log-probabilities and values the
+    rollout acted with (shared and per-agent networks, DIAL's noisy channel)."""
+    from policies.checkpoint import build_policy
+    from policies.rollout import Runner, collect_rollout, masked_log_probs
+    from policies.trainer import decision_chunks, forward_decision_chunks, trainable_samples
+
+    cfg = make_config("warehouse", method, overrides=[*WAREHOUSE, "policy.memory=gru"])
+    policy = build_policy(cfg)
+    runner = Runner(cfg.spec(), cfg.spec().make(2, 3), policy, noise_std=0.5)
+    ro = collect_rollout(runner, policy, 30, torch.Generator().manual_seed(1), 0.5)
+    s = trainable_samples(ro, cfg)
+    table = decision_chunks(s, 2)
+    assert sorted(table[table >= 0].tolist()) == list(range(len(s.index)))
+    for chunk in table:
+        t, e, i = s.index[chunk[chunk >= 0]].T
+        assert len(set(zip(e, i, strict=True))) == 1 and np.all(np.diff(t) > 0)
+    started = torch.from_numpy(np.cumsum(ro.start.numpy(), axis=0, dtype=np.int32))
+    with torch.no_grad():
+        logits, values, rows = forward_decision_chunks(policy, ro, s, table, started)
+    assert sorted(rows.tolist()) == list(range(len(s.index)))
+    logp, _ = masked_log_probs(logits)
+    chosen = logp.gather(1, s.actions[rows, None])[:, 0]
+    torch.testing.assert_close(chosen, s.old_logp[rows], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(values, s.old_values[rows], atol=1e-5, rtol=1e-5)
+    if method == "cacl":  # a random draw of chunks (the minibatch) replays the same
+        some = table[np.random.default_rng(0).permutation(len(table))[: len(table) // 2]]
+        with torch.no_grad():
+            part, _, part_rows = forward_decision_chunks(policy, ro, s, some, started)
+        order = {r: k for k, r in enumerate(rows.tolist())}
+        torch.testing.assert_close(part, logits[[order[r] for r in part_rows.tolist()]])
+
+
 def test_sequence_minibatches_hold_about_minibatch_size_decisions():
     """Recurrent minibatches count decisions, as feed-forward ones do: as many chunks as hold
     about ``minibatch_size`` of them (a warehouse robot decides on about one step in 16), not
