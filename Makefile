@@ -96,8 +96,11 @@ bench-ppo: setup
 # from the checkpoints. `make plan-tables` prices what is left in CPU hours (each row measured
 # for two learning steps: minutes); on a Ray cluster add --ray-address HEAD_IP:6379 to each line.
 TABLE_ROWS = none scalecomm dial aecomm cacl none-gru scalecomm-gru dial-gru aecomm-gru cacl-gru
-TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --iterations 64 --rows $(TABLE_ROWS)
-TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --iterations 64 --rows $(TABLE_ROWS)
+# Held-out deliveries every 4 iterations as each run trains: the curves the convergence
+# column ("last-quarter gain") is computed from.
+TABLE_EVAL = --set eval_every=4 --set eval_episodes=20
+TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
+TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
 bench-tables: setup
 	$(PY) bench/ppo_table.py $(TABLES_SMALL) --backend ray --train-ssl
 	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --backend ray --train-ssl

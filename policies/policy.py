@@ -30,6 +30,7 @@ one of its decisions, and the memory steps every step.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
@@ -164,10 +165,16 @@ class AgentNet(nn.Module):
         return y, new_state
 
 
-def _take(x: Tensor | None, idx: Tensor | None) -> Tensor | None:
+def _take(x: Tensor | None, idx: Tensor | slice | None) -> Tensor | None:
     if x is None or idx is None:
         return x
     return x[idx]
+
+
+@functools.lru_cache(maxsize=64)
+def _interleaved(rows: int, agents: int) -> Tensor:
+    """(rows,) 0, 1, .., N - 1, 0, 1, ..: the agent of each row of a flattened (..., N) batch."""
+    return torch.arange(agents).repeat(rows // agents)
 
 
 def _peer_rows(x: Tensor, peers: Tensor, dim: int = -2) -> Tensor:
@@ -256,10 +263,14 @@ class CommPolicy(nn.Module):
         """The method instance of every net (one when shared)."""
         return [net.method for net in self.nets]
 
-    def agent_groups(self, agent: Tensor) -> list[tuple[AgentNet, Tensor | None]]:
-        """(net, row indices) per net; indices None when one net serves every row."""
+    def agent_groups(self, agent: Tensor) -> list[tuple[AgentNet, Tensor | slice | None]]:
+        """(net, rows) per net: None when one net serves every row; a strided slice when the
+        batch is a flattened (..., N) one (the rollout's, a chunk's), row indices else."""
         if len(self.nets) == 1:
             return [(self.nets[0], None)]
+        N, B = len(self.nets), agent.shape[0]
+        if B and B % N == 0 and torch.equal(agent, _interleaved(B, N)):
+            return [(net, slice(k, None, N)) for k, net in enumerate(self.nets)]
         groups = []
         for k, net in enumerate(self.nets):
             idx = torch.nonzero(agent == k).squeeze(1)
@@ -274,6 +285,14 @@ class CommPolicy(nn.Module):
         groups = self.agent_groups(agent)
         if len(groups) == 1 and groups[0][1] is None:
             return fn(*groups[0])
+        if isinstance(groups[0][1], slice):
+            # Views in, one stack out: no row gathers and no scatter (with their index_add /
+            # index_put backward): pp-7x7 CACL iterations at 0.67x the CPU (0.84x with a GRU).
+            parts = [fn(net, idx) for net, idx in groups]
+            return tuple(
+                torch.stack(p, dim=1).reshape(agent.shape[0], *p[0].shape[1:])
+                for p in zip(*parts, strict=True)
+            )
         out: list[Tensor] | None = None
         for net, idx in groups:
             part = fn(net, idx)

@@ -266,6 +266,26 @@ def test_per_agent_rows_run_their_own_network():
     torch.testing.assert_close(u[3], u0[0])
 
 
+def test_per_agent_routing_of_a_flattened_batch_equals_routing_by_row_index():
+    """A batch laid out (..., N) (the rollout's, a chunk's) is routed by strided views and one
+    stack; it must give what routing each agent's rows by index gives, values and gradients."""
+    policy = _grid("cacl", env="tj-easy")
+    N = policy.num_agents
+    obs = torch.rand(3 * N, policy.spec.obs_dim, requires_grad=True)
+    agent = torch.arange(N).repeat(3)
+    assert isinstance(policy.agent_groups(agent)[0][1], slice)
+    order = torch.randperm(3 * N, generator=torch.Generator().manual_seed(0))
+    assert not isinstance(policy.agent_groups(agent[order])[0][1], slice)
+    h, z, u = policy.sense(obs, agent)
+    h2, z2, u2 = policy.sense(obs[order], agent[order])
+    for fast, slow in ((h, h2), (z, z2), (u, u2)):
+        torch.testing.assert_close(fast[order], slow)
+    weights = torch.randn_like(z)
+    (grad_fast,) = torch.autograd.grad((z[order] * weights).sum(), obs)
+    (grad_slow,) = torch.autograd.grad((z2 * weights).sum(), obs)
+    torch.testing.assert_close(grad_fast, grad_slow)
+
+
 def test_peer_rows_equal_advanced_indexing_values_and_gradients():
     """The peers' rows of every receiver, taken by one index_select (the fast form), are
     x[..., peers, :] exactly, for messages, read messages and masks, and so are the gradients
