@@ -585,9 +585,12 @@ def export_main(argv: Sequence[str] | None = None, prog: str = "scalecomm export
         path = export_run(state, out)
         policy = load_policy(path, state.spec.layout)
         meta = policy.metadata
+        memory = meta["memory"]
+        if memory != "none":
+            memory += f" over {meta['memory_steps']}"
         print(
             f"{path}: {path.stat().st_size / 1024:.0f} KiB, {meta['method']} ({meta['wire']} "
-            f"wire, memory {meta['memory']}), iteration {state.iteration}, layout "
+            f"wire, memory {memory}), iteration {state.iteration}, layout "
             f"{policy.layout.version}"
         )
         return 0

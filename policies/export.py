@@ -10,8 +10,9 @@ A policy file is one ``torch.jit.save`` archive of :class:`ExportedPolicy`:
   present and fresh; P may be 0), and each robot's memory state (B, S) (S = 0 without memory;
   zeros when the robot starts: a new episode, a (re)join) -> (action logits (B, K + 1), the
   message each robot sends as the receivers will read it (B, d), its wire symbol (B,) int64,
-  the new memory state (B, S)). Invalid slots have logit -inf; the greedy action is the argmax,
-  K = skip.
+  the new memory state (B, S); a robot's memory steps at its decisions only and is handed back
+  unchanged at the other steps, ``metadata["memory_steps"]``). Invalid slots have logit -inf;
+  the greedy action is the argmax, K = skip.
 * The wire (``metadata["wire"]``, :mod:`policies.methods.base`): ``unit`` sends the vector
   (and its nearest prototype id as the symbol), ``token`` only the symbol (a prototype id; the
   receiver looks up the row of ``metadata["codebook"]``), ``bits`` only the symbol (the bits as
@@ -21,7 +22,9 @@ Metadata in ``_extra_files``:
 
 * ``layout.json``: :meth:`sim_world.obs_layout.ObservationLayout.to_dict` of the training world,
   the one record of the observation layout (K, sizes, field names, normalisers, version);
-* ``metadata.json``: format, method, wire, message_dim, memory, state_dim, per_agent,
+* ``metadata.json``: format, method, wire, message_dim, memory, state_dim, memory_steps
+  ("decisions", or "every step" without memory; files exported before it existed have no such
+  key, and their memory stepped every step), per_agent,
   num_agents, num_prototypes, the codebook (P x d list), training_command, git_revision,
   torch_version, created (UTC ISO time) and whatever ``extra`` the exporter passed.
 
@@ -150,6 +153,7 @@ def policy_metadata(
         "message_dim": policy.message_dim,
         "memory": policy.cfg.memory,
         "state_dim": policy.state_dim,
+        "memory_steps": "decisions" if policy.memory_at_decisions else "every step",
         "per_agent": len(policy.nets) > 1,
         "num_agents": policy.num_agents,
         "num_prototypes": int(codebook.shape[0]),

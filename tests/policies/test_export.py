@@ -65,6 +65,7 @@ def test_exported_module_equals_the_eager_policy_in_every_edge_case(tmp_path, me
     meta = loaded.metadata
     assert not {"num_candidates", "scan_bins", "n_self", "layout_version"} & set(meta)
     assert meta["method"] == method and meta["memory"] == memory and meta["state_dim"] == S
+    assert meta["memory_steps"] == ("decisions" if S else "every step")
     assert meta["wire"] == policy.wire and meta["per_agent"] == (len(policy.nets) > 1)
     assert meta["training_command"] == "pytest" and meta["git_revision"]
     assert loaded.layout == LAYOUT

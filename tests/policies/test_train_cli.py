@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from policies.cli import figure_main, train_main
+from policies.cli import export_main, figure_main, train_main
 from policies.figure import final_scores, load_runs, table
 from sim_world.stats import mean_ci
 from tests.bench_scripts import bench_module
@@ -38,6 +38,31 @@ def test_a_recurrent_run_from_the_command_line_writes_its_logs_and_resumes(tmp_p
     assert "train tj-easy aecomm-dial: 2 iterations" in capsys.readouterr().out
     assert train_main(["--resume", "--out", str(out), "--iterations", "3", "--no-progress"]) == 0
     assert len(list(csv.DictReader(open(out / "progress.csv")))) == 3
+
+
+def test_a_recurrent_warehouse_run_exports_a_file_whose_memory_steps_at_decisions(tmp_path, capsys):
+    """The file says how its memory steps, and does it: a robot that does not decide (busy)
+    gets its state back unchanged; one that decides, a new state."""
+    from policies.export import load_policy
+    from sim_world import Warehouse, WarehouseConfig
+    from tests.policies.nets import LAYOUT, warehouse_batch
+
+    out = tmp_path / "run"
+    argv = ["--env", "warehouse", "--method", "none", "--recurrent", "--layout", "small"]
+    sets = [*TINY, "--iterations", "1", "--set", "eval_episodes=0"]
+    assert train_main([*argv, "--out", str(out), *sets]) == 0
+    capsys.readouterr()
+    assert export_main(["--ckpt", str(out / "checkpoint.pt"), "--out", str(tmp_path / "p.pt")]) == 0
+    assert "memory gru over decisions" in capsys.readouterr().out
+    policy = load_policy(tmp_path / "p.pt", Warehouse(WarehouseConfig(layout="small")).obs_layout)
+    assert policy.metadata["memory_steps"] == "decisions"
+    obs, peers, mask = warehouse_batch(b=2, p=0, d=policy.metadata["message_dim"])
+    idle = LAYOUT.self_index("phase_idle")
+    obs[:, idle] = torch.tensor([0.0, 1.0])  # row 0 busy, row 1 idle; both with a valid slot
+    obs[:, LAYOUT.offsets[1]] = 1.0
+    state = torch.rand(2, policy.metadata["state_dim"])
+    *_, new = policy.module(obs, torch.zeros(2, dtype=torch.long), peers, mask, state)
+    assert torch.equal(new[0], state[0]) and not torch.allclose(new[1], state[1])
 
 
 def test_help_lists_the_envs_and_methods(capsys):
