@@ -667,6 +667,33 @@ def anchors_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ancho
     return _run(body)
 
 
+@returns_code
+def ship_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ship") -> int:
+    """Test the throughput table's best learned policy against the shipped one on fresh worlds,
+    and with --write ship it if it is better (policies/ship.py)."""
+    from policies.ship import TEST_SEED, ship
+
+    parser = OneLineParser(prog=prog, description=ship_main.__doc__)
+    parser.add_argument("--runs", required=True, help="the table's runs (with table.json)")
+    add_world_arguments(parser, steps=300)
+    parser.add_argument("--shipped", help="the file to test against (default: the shipped one "
+                        "whose layout is the world's)")  # fmt: skip
+    parser.add_argument("--episodes", type=count(2), default=20, help="fresh test worlds")
+    parser.add_argument("--seed", type=int, default=TEST_SEED, help="first test world seed")
+    parser.add_argument("--write", action="store_true",
+                        help="replace the shipped file when the candidate is better")  # fmt: skip
+    args = parse(parser, argv)
+
+    def body() -> int:
+        world = world_config(args.scenario, args.layout, args.steps)
+        shipped = Path(args.shipped) if args.shipped else None
+        verdict = ship(Path(args.runs), world, shipped, args.episodes, args.seed, args.write)
+        print(verdict.line())
+        return 0
+
+    return _run(body)
+
+
 COMMANDS: dict[str, Callable[..., int]] = {
     "train": train_main,
     "ssl": ssl_main,
@@ -675,6 +702,7 @@ COMMANDS: dict[str, Callable[..., int]] = {
     "export": export_main,
     "figure": figure_main,
     "anchors": anchors_main,
+    "ship": ship_main,
 }
 
 

@@ -57,6 +57,10 @@ VERBS: dict[str, tuple[str, str]] = {
         "policies.cli:anchors_main",
         "published numbers (IC3Net, CommNet, the paper) beside our grid runs",
     ),
+    "ship": (
+        "policies.cli:ship_main",
+        "test the throughput table's best policy against the shipped one; --write ships it",
+    ),
     "record": (
         "scalecomm_ros.recorder",
         "record topics to an MCAP file in the rosbag2 layout (like ros2 bag record)",

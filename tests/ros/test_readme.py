@@ -77,6 +77,7 @@ NOT_RUN = {  # command prefix -> why it is not run here
         "serves until Ctrl-C on a fixed port; tests/ros/test_dashboard*.py run it on free ports"
     ),
     "python bench/ppo_table.py --ray-address": "needs the Ray cluster above",
+    "scalecomm ship": "needs a finished table; tests/policies/test_ship.py runs it on a made one",
 }
 
 

@@ -1,0 +1,103 @@
+"""``scalecomm ship``: the table's best run is chosen on the table's worlds, tested against the
+shipped file on fresh ones, and replaces it only when the paired interval is above zero."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+
+from policies.cli import ship_main
+from policies.export import DEFAULT_POLICY_DIR
+from policies.runtime import export_untrained_policy
+from policies.ship import TEST_SEED, best_candidate
+from sim_world.config import world_config
+
+TRAINED = DEFAULT_POLICY_DIR / "scalecomm_small.pt"
+WORLD = ["--scenario", "decentralised", "--layout", "small", "--steps", "150"]
+
+
+def _table(runs, rows):
+    """A table.json as scalecomm eval writes it, with a policy file in each listed run."""
+    for key, seeds in rows.items():
+        for seed, source in seeds.items():
+            (runs / key / seed).mkdir(parents=True)
+            shutil.copyfile(source[1], runs / key / seed / "policy.pt")
+    table = [
+        {"key": key, "learned": True, "mean": sum(v[0] for v in seeds.values()) / len(seeds),
+         "seed_means": {seed: v[0] for seed, v in seeds.items()}}
+        for key, seeds in rows.items()
+    ]  # fmt: skip
+    table.append({"key": "auction", "mean": 99.0})  # a reference row is never a candidate
+    (runs / "table.json").write_text(json.dumps({"command": "test", "rows": table}))
+
+
+@pytest.fixture
+def untrained(tmp_path):
+    return export_untrained_policy(
+        tmp_path / "untrained.pt", world_config("decentralised", "small"), seed=1
+    )
+
+
+def test_the_best_row_and_its_best_seed_are_the_candidate(tmp_path, untrained):
+    runs = tmp_path / "runs"
+    _table(runs, {"none": {"seed0": (20.0, untrained)},
+                  "dial-gru": {"seed0": (21.0, untrained), "seed1": (23.0, TRAINED)}})  # fmt: skip
+    best = best_candidate(runs)
+    assert (best.row, best.seed, best.row_mean, best.seed_mean) == ("dial-gru", "seed1", 22.0, 23.0)
+    assert best.path == str(runs / "dial-gru" / "seed1" / "policy.pt")
+
+
+def test_a_better_candidate_is_shipped_with_its_copies_and_a_worse_one_is_not(
+    tmp_path, untrained, capsys
+):
+    runs = tmp_path / "runs"
+    _table(runs, {"scalecomm": {"seed0": (20.0, TRAINED)}})
+    shipped = tmp_path / "ship" / "scalecomm_small.pt"
+    shipped.parent.mkdir()
+    shutil.copyfile(untrained, shipped)
+    shipped.with_name(shipped.name + ".onnx").write_bytes(b"a stale copy")
+    argv = ["--runs", str(runs), *WORLD, "--shipped", str(shipped), "--episodes", "6"]
+    assert ship_main(argv) == 0  # without --write nothing changes
+    assert "ship: scalecomm/seed0" in capsys.readouterr().out
+    assert shipped.read_bytes() == untrained.read_bytes()
+    assert ship_main([*argv, "--write"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("ship: ") and out.strip().endswith("written")
+    assert shipped.read_bytes() == TRAINED.read_bytes()
+    assert shipped.with_name(shipped.name + ".onnx").read_bytes() != b"a stale copy"
+    verdict = json.loads((runs / "ship.json").read_text())
+    assert verdict["written"] and verdict["first_seed"] == TEST_SEED and verdict["low"] > 0
+    # the same file against itself: no gain, kept
+    assert ship_main([*argv, "--write"]) == 0
+    assert capsys.readouterr().out.startswith("keep: ")
+    assert shipped.read_bytes() == TRAINED.read_bytes()
+
+
+@pytest.mark.parametrize(
+    "setup, message",
+    [("no table", "table.json not found"), ("no learned row", "no learned row"),
+     ("no file", "has no policy file")],
+)  # fmt: skip
+def test_bad_input_is_one_line_and_changes_nothing(tmp_path, capsys, setup, message):
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    if setup == "no learned row":
+        (runs / "table.json").write_text(json.dumps({"rows": [{"key": "auction", "mean": 1}]}))
+    if setup == "no file":
+        row = {"key": "none", "learned": True, "mean": 1.0, "seed_means": {"seed0": 1.0}}
+        (runs / "table.json").write_text(json.dumps({"rows": [row]}))
+    before = TRAINED.read_bytes()
+    assert ship_main(["--runs", str(runs), *WORLD, "--write"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: ") and message in err and "\n" not in err
+    assert TRAINED.read_bytes() == before
+    assert not (runs / "ship.json").exists()
+
+
+def test_the_test_worlds_are_disjoint_from_the_tables_and_the_trainings():
+    from policies.evaluate_policy import EVAL_SEED
+    from policies.train_config import TRAIN_SEED_STRIDE
+
+    assert EVAL_SEED + 10_000 <= TEST_SEED < TRAIN_SEED_STRIDE
