@@ -7,15 +7,22 @@
 from __future__ import annotations
 
 import csv
+import os
 from pathlib import Path
 
 
 def write_csv(history: list[dict], path: str | Path) -> None:
+    """The whole history, written beside ``path`` and renamed over it: a reader (the figure,
+    the plan, the anchors, a run's resume) never sees half a file, even when the session ends
+    the run mid-write."""
+    path = Path(path)
     columns = list(dict.fromkeys(k for row in history for k in row))
-    with open(path, "w", newline="") as f:
+    partial = path.with_name(path.name + ".partial")
+    with open(partial, "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
         writer.writerows(history)
+    os.replace(partial, path)
 
 
 def read_csv(path: str | Path) -> list[dict[str, float]]:

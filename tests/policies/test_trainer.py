@@ -357,6 +357,28 @@ def test_sequence_minibatches_hold_about_minibatch_size_decisions():
     assert len(none) == 1  # no decision at all: one minibatch (the auxiliary loss's)
 
 
+def test_progress_csv_is_never_seen_half_written(tmp_path, monkeypatch):
+    """Readers (the plan, the anchors) open progress.csv while the run rewrites it, and a
+    session's end can kill the run mid-write: the old whole file stays until the new one is."""
+    import csv as csv_module
+
+    from policies.learning_curves import read_csv, write_csv
+
+    path = tmp_path / "progress.csv"
+    rows = [{"iteration": i, "x": 0.5} for i in (1, 2, 3)]
+    write_csv(rows[:2], path)
+
+    class Dies(csv_module.DictWriter):
+        def writerows(self, rows):
+            super().writerow(rows[0])
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(csv_module, "DictWriter", Dies)
+    with pytest.raises(KeyboardInterrupt):
+        write_csv(rows, path)
+    assert [int(r["iteration"]) for r in read_csv(path)] == [1, 2]
+
+
 def test_a_run_stopped_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypatch):
     """A session's end kills its runs wherever they are; one killed inside torch.save must still
     resume from its previous checkpoint, not find a truncated file."""
