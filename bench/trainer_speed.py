@@ -18,9 +18,17 @@ split:
 13fe262``) times the former trainer of the env (``scalecomm ppo`` for the warehouse,
 ``scalecomm marl train`` for a grid) at the same settings, alternating new and old
 ``--pairs`` times in one run (the machine's load changes; pairs make the ratio honest), and
-prints new / old seconds per env step. The pairs compare the CPU time of the process (one
-torch thread each, the first iteration, which loads and warms up, left out): on a shared
-machine wall time swings with the load, CPU time much less.
+prints new / old seconds per env step. ``--against PATH`` (a checkout of the one trainer at
+another revision, e.g. ``git worktree add PATH HEAD`` before a change) pairs this tree's
+trainer with that one's the same way, at the same settings (``--memory``, ``--layout``,
+``--set``), each tree first in every other pair, and prints this / that CPU per env step:
+
+    python bench/trainer_speed.py --env warehouse --method cacl --memory gru --layout medium \
+        --iterations 2 --against /tmp/wt-before --pairs 2
+
+The pairs compare the CPU time of the process (one torch thread each, the first iteration,
+which loads and warms up, left out): on a shared machine wall time swings with the load, CPU
+time much less.
 """
 
 from __future__ import annotations
@@ -40,20 +48,36 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(os.environ.get("TRAINER_SPEED_TREE") or Path(__file__).resolve().parents[1])
+"""The tree whose trainer is timed: this one, or ``--against``'s in a child process."""
 sys.path.insert(0, str(ROOT))
 KEYS = ("time/sim_s", "time/inference_s", "time/update_s", "time/iteration_s")
 
 
-def new_run(env: str, method: str, iterations: int, memory: str = "none") -> dict:
-    """Mean split of ``iterations`` iterations of the one trainer (this process)."""
+def new_run(
+    env: str,
+    method: str,
+    iterations: int,
+    memory: str = "none",
+    layout: str | None = None,
+    sets: tuple[str, ...] = (),
+) -> dict:
+    """Mean split of ``iterations`` iterations of the one trainer (this process); ``layout``
+    a warehouse preset, ``sets`` key=value config overrides."""
     from policies.train_config import make_config
     from policies.trainer import train
 
+    base = None
+    if layout:
+        from sim_world.config import world_config
+        from sim_world.config_io import config_to_dict
+
+        base = {"world": config_to_dict(world_config("decentralised", layout, None))}
+
     def config(n: int):
-        return make_config(env, method, overrides=[
+        return make_config(env, method, base=base, overrides=[
             f"iterations={n}", "init=scratch", "progress=false", "tensorboard=false",
-            "eval_episodes=0", f"policy.memory={memory}",
+            "eval_episodes=0", f"policy.memory={memory}", *sets,
         ])  # fmt: skip
 
     train(config(1))  # warm-up: imports, first allocations
@@ -102,13 +126,25 @@ def old_run(tree: Path, env: str, method: str, iterations: int) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def new_run_child(env: str, method: str, iterations: int) -> dict:
-    """:func:`new_run` in a fresh child process, as the former trainer's runs are: run after
-    run in one process, the one trainer's CPU per step crept up by up to 40 % (allocator and
-    caches), which made the pairs compare a worn process with fresh ones."""
+def new_run_child(
+    env: str,
+    method: str,
+    iterations: int,
+    memory: str = "none",
+    layout: str | None = None,
+    sets: tuple[str, ...] = (),
+    tree: Path | None = None,
+) -> dict:
+    """:func:`new_run` in a fresh child process (of ``tree``'s trainer, default this one's),
+    as the former trainer's runs are: run after run in one process, the one trainer's CPU per
+    step crept up by up to 40 % (allocator and caches), which made the pairs compare a worn
+    process with fresh ones."""
+    spec = {"env": env, "method": method, "iterations": iterations, "memory": memory,
+            "layout": layout, "sets": list(sets)}  # fmt: skip
     run = subprocess.run(
-        [sys.executable, __file__, "--child", env, method, str(iterations)], cwd=ROOT,
-        check=True, capture_output=True, text=True,
+        [sys.executable, __file__, "--child", json.dumps(spec)], cwd=tree or ROOT, check=True,
+        capture_output=True, text=True,
+        env={**os.environ, "TRAINER_SPEED_TREE": str(tree or ROOT)},
     )  # fmt: skip
     return json.loads(run.stdout.strip().splitlines()[-1])
 
@@ -131,16 +167,45 @@ def main(argv=None) -> int:
         help="the former trainer's method to pair with (default --method; e.g. cacl against "
         "the new cacl-shared: the former CACL was one shared network)",
     )
+    parser.add_argument("--memory", default="none", help="the timed policy's memory")
+    parser.add_argument("--layout", help="warehouse layout preset (default: the config's)")
+    parser.add_argument("--set", action="append", default=[], help="key=value config field")
+    parser.add_argument("--against", type=Path, help="checkout of the one trainer to pair with")
     parser.add_argument("--json", help="write the figures here")
-    parser.add_argument("--child", nargs=3, help=argparse.SUPPRESS)  # env method iterations
+    parser.add_argument("--child", help=argparse.SUPPRESS)  # a JSON of new_run's arguments
     args = parser.parse_args(argv)
     if args.child:
-        env, method, iterations = args.child
-        print(json.dumps(new_run(env, method, int(iterations))))
+        spec = json.loads(args.child)
+        spec["sets"] = tuple(spec["sets"])
+        print(json.dumps(new_run(**spec)))
+        return 0
+    settings = (args.memory, args.layout, tuple(args.set))
+    if args.against:
+        out = {"env": args.env, "method": args.method, "memory": args.memory,
+               "layout": args.layout, "sets": args.set, "against": str(args.against),
+               "load": os.getloadavg()[0]}  # fmt: skip
+        ratios = []
+        for pair in range(args.pairs):
+            # Every other pair runs the other tree first: on this machine the first child of
+            # a pair ran about 11 % slower than the second, tree against the same tree.
+            first_here = pair % 2 == 0
+            trees = (None, args.against) if first_here else (args.against, None)
+            times = [new_run_child(args.env, args.method, args.iterations, *settings, tree)
+                     for tree in trees]  # fmt: skip
+            a, b = times if first_here else times[::-1]
+            ratios.append(per_step(a) / per_step(b))
+            print(f"  pair: this tree {a['cpu_s']:.2f} CPU-s / iteration (update "
+                  f"{a['time/update_s']:.2f} s), {args.against} {b['cpu_s']:.2f} (update "
+                  f"{b['time/update_s']:.2f} s): ratio {ratios[-1]:.3f}", flush=True)  # fmt: skip
+        out["ratios"] = ratios
+        print(f"  this / {args.against} CPU per env step: median {np.median(ratios):.3f} over "
+              f"{len(ratios)} pairs")  # fmt: skip
+        if args.json:
+            Path(args.json).write_text(json.dumps(out, indent=1))
         return 0
     out: dict = {"env": args.env, "method": args.method, "old_method": args.old_method,
                  "load": os.getloadavg()[0]}  # fmt: skip
-    new = new_run(args.env, args.method, args.iterations)
+    new = new_run(args.env, args.method, args.iterations, *settings)
     out["new"] = new
     print(f"{args.env} {args.method}: {new['env_steps']} env steps per iteration, mean of "
           f"{args.iterations} iterations")  # fmt: skip
@@ -150,7 +215,7 @@ def main(argv=None) -> int:
     print(f"  {'total':>10}: {new['time/iteration_s']:6.2f} s/iteration "
           f"({new['env_steps'] / new['time/iteration_s']:.0f} env steps/s)")  # fmt: skip
     if args.recurrent:
-        gru = new_run(args.env, args.method, args.iterations, "gru")
+        gru = new_run(args.env, args.method, args.iterations, "gru", *settings[1:])
         out["gru"] = gru
         print(f"  GRU: {gru['time/iteration_s']:.2f} s/iteration = "
               f"{gru['time/iteration_s'] / new['time/iteration_s']:.2f} x feed-forward "
@@ -158,7 +223,7 @@ def main(argv=None) -> int:
     if args.old_tree:
         ratios = []
         for _ in range(args.pairs):
-            a = new_run_child(args.env, args.method, args.iterations)
+            a = new_run_child(args.env, args.method, args.iterations, *settings)
             b = old_run(args.old_tree, args.env, args.old_method or args.method, args.iterations)
             ratios.append(per_step(a) / per_step(b))
             print(f"  pair: new {per_step(a) * 1e3:.3f} ms CPU / env step, old "

@@ -9,6 +9,7 @@ remembers crosses from one trajectory into another.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
 
 import torch
@@ -69,3 +70,68 @@ def build_memory(kind: str, input_dim: int, hidden: int) -> nn.Module:
     if kind == "lstm":
         return LSTMMemory(input_dim, hidden)
     raise ValueError(f"memory must be one of {', '.join(MEMORIES)}, got {kind!r}")
+
+
+def replay(
+    cores: Sequence[nn.Module],
+    x: Tensor,
+    state: Tensor,
+    start: Tensor,
+    live: Sequence[int] | None = None,
+    steps: Tensor | None = None,
+) -> list[Tensor]:
+    """G memories of one kind (a per-agent policy's, one per agent; or one shared) replayed
+    over L steps at once: ``x`` (G, L, R, D) the inputs of R rows each, ``state`` (G, R, S)
+    their states before the first step, ``start`` (L, G, R) where a row's trajectory starts.
+    Returns each step's outputs (G, R_p, H); with ``live`` only the first ``live[p]`` rows of
+    each memory are stepped at step p (rows sorted longest sequence first, as a packed
+    sequence's). ``steps`` (L, G, R): where a row's memory steps; elsewhere its state is
+    held (zeroed where its trajectory starts) and is its output (a memory stepping at an
+    agent's decisions only, :meth:`policies.policy.AgentNet.step_memory`).
+
+    The same arithmetic as stepping each core (``nn.GRUCell`` / ``nn.LSTMCell``) on its rows
+    step by step, in fewer and larger calls: the input projections of all L steps are one
+    batched product, and each step is one product per kind of gate for all G memories rather
+    than G calls. A per-agent policy's update on a few rows an agent and step (the warehouse's
+    decisions) was bound by the calls' overhead, not their arithmetic."""
+    core = cores[0]
+    G, L, R, _ = x.shape
+    if isinstance(core, NoMemory):
+        return [x[:, p, : (R if live is None else live[p])] for p in range(L)]
+    cells = [c.cell for c in cores]
+    w_ih = torch.stack([c.weight_ih for c in cells]).transpose(1, 2)  # (G, D, K)
+    w_hh = torch.stack([c.weight_hh for c in cells]).transpose(1, 2)  # (G, H, K)
+    b_ih = torch.stack([c.bias_ih for c in cells])[:, None, :]
+    b_hh = torch.stack([c.bias_hh for c in cells])[:, None, :]
+    gates_x = torch.baddbmm(b_ih, x.reshape(G, L * R, -1), w_ih).reshape(G, L, R, -1)
+    keep = (~start).to(state.dtype)
+    lstm = isinstance(core, LSTMMemory)
+    H = core.hidden if lstm else core.state_dim
+    h, c = (state[..., :H], state[..., H:]) if lstm else (state, None)
+    ys = []
+    for p in range(L):
+        n_live = R if live is None else live[p]
+        k = keep[p, :, :n_live, None]
+        h = h[:, :n_live] * k
+        gi, gh = gates_x[:, p, :n_live], torch.baddbmm(b_hh, h, w_hh)
+        if lstm:
+            c = c[:, :n_live] * k
+            i, f, g, o = (gi + gh).chunk(4, dim=-1)
+            c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h_new = torch.sigmoid(o) * torch.tanh(c_new)
+        else:
+            # nn.GRUCell's gates, in as few ops as the arithmetic allows (each is an autograd
+            # node a step): r, z = sigmoid(.), n = tanh(i_n + r h_n), h' = n + z (h - n)
+            r, z = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H]).chunk(2, dim=-1)
+            n = torch.tanh(torch.addcmul(gi[..., 2 * H :], r, gh[..., 2 * H :]))
+            h_new = torch.lerp(n, h, z)
+        if steps is not None:
+            stepped = steps[p, :, :n_live, None]
+            h_new = torch.where(stepped, h_new, h)
+            if lstm:
+                c_new = torch.where(stepped, c_new, c)
+        h = h_new
+        if lstm:
+            c = c_new
+        ys.append(h)
+    return ys

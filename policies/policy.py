@@ -31,7 +31,7 @@ one of its decisions, and the memory steps every step.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
 
@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from policies.envs import EnvSpec
 from policies.grid_net import GridBody, GridNetConfig
-from policies.memory import MEMORIES, build_memory
+from policies.memory import MEMORIES, build_memory, replay
 from policies.methods import CommMethod, MethodsConfig, build_method, method_class
 from policies.methods.base import MAX_BITS
 from policies.warehouse_net import WarehouseBody, WarehouseNetConfig
@@ -355,6 +355,18 @@ class CommPolicy(nn.Module):
                 _take(x, i), _take(obs, i), _take(state, i), _take(start, i)
             ),
         )
+
+    def replay(
+        self,
+        x: Tensor,
+        state: Tensor,
+        start: Tensor,
+        live: Sequence[int] | None = None,
+        steps: Tensor | None = None,
+    ) -> list[Tensor]:
+        """The update's memory over L steps at once (:func:`policies.memory.replay`): ``x``
+        (G, L, R, D) with G the nets (one shared, or one per agent), each with its R rows."""
+        return replay([net.memory for net in self.nets], x, state, start, live, steps)
 
     def heads(
         self, y: Tensor, obs: Tensor, u: Tensor, peers: Tensor, peer_mask: Tensor, agent: Tensor

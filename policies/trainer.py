@@ -275,33 +275,6 @@ def forward_chunks(
     def now(x: Tensor) -> Tensor:  # the rows of steps start .. start + L - 1
         return x.reshape(L + 1, C * N, *x.shape[1:])[1:].reshape(L * C * N, *x.shape[1:])
 
-    receivers = agents.repeat(L * C)
-    P = policy.peers.shape[1]
-    heard = sent[1:] if policy.message_delay == 0 else sent[:-1]  # sent at t, or at t - 1
-    peers = policy.read_peers(heard).reshape(L * C * N, P, -1)
-    mask = ro.msg_valid[steps[1:], cols[1:]][:, :, policy.peers].reshape(L * C * N, P)
-    obs = now(obs_all.reshape((L + 1) * C * N, -1))
-    x = policy.context(now(z), obs, now(u), peers, mask, receivers)
-    if policy.state_dim:
-        x = x.reshape(L, C * N, -1)
-        step_obs = obs.reshape(L, C * N, -1)
-        state = ro.state[steps[1], cols[1]].reshape(C * N, -1)
-        start = ro.start[steps[1:], cols[1:]].reshape(L, C * N)
-        step_agent = agents.repeat(C)
-        ys = []
-        for s in range(L):
-            y, state = policy.remember(x[s], state, start[s], step_agent, step_obs[s])
-            ys.append(y)
-        x = torch.stack(ys).reshape(L * C * N, -1)
-    inputs = (x, obs, now(u), peers, mask, receivers)
-    if picked is not None:
-        rows = picked.reshape(-1)
-        inputs = tuple(t[rows] for t in inputs)
-    if inputs[0].shape[0]:
-        logits, values = policy.heads(*inputs)
-    else:  # no decision among these rows (an auxiliary window)
-        logits, values = x.new_zeros((0, 0)), x.new_zeros((0,))
-
     def shaped(t: Tensor) -> Tensor:
         return now(t).reshape(L, C, N, -1)
 
@@ -311,6 +284,39 @@ def forward_chunks(
         u=shaped(u), sent=sent[1:], agent=agents, own=torch.ones(N, dtype=torch.bool),
         progress=progress,
     )  # fmt: skip
+    if picked is not None and not bool(picked.any()):
+        # An auxiliary window: the losses read the encoder's and the wire's rows only, so the
+        # peers' reading, the context, the memory replay and the heads would be thrown away
+        # (in a recurrent warehouse update, a third of the GRU steps).
+        return ChunkOutput(h.new_zeros((0, 0)), h.new_zeros((0,)), aux)
+    receivers = agents.repeat(L * C)
+    P = policy.peers.shape[1]
+    heard = sent[1:] if policy.message_delay == 0 else sent[:-1]  # sent at t, or at t - 1
+    peers = policy.read_peers(heard).reshape(L * C * N, P, -1)
+    mask = ro.msg_valid[steps[1:], cols[1:]][:, :, policy.peers].reshape(L * C * N, P)
+    obs = now(obs_all.reshape((L + 1) * C * N, -1))
+    x = policy.context(now(z), obs, now(u), peers, mask, receivers)
+    if policy.state_dim:
+        G = len(policy.nets)  # one shared memory, or one per agent
+
+        def by_net(t: Tensor) -> Tensor:  # (L, C, N, ...) -> (G, L, C * N / G, ...)
+            return t.reshape(L, C * N // G, G, *t.shape[3:]).movedim(2, 0)
+
+        state = ro.state[steps[1], cols[1]].reshape(C * N // G, G, -1).movedim(1, 0)
+        start = by_net(ro.start[steps[1:], cols[1:]]).movedim(0, 1)
+        stepping = None
+        if policy.memory_at_decisions:
+            stepping = by_net(policy.nets[0].body.decides(obs).reshape(L, C, N)).movedim(0, 1)
+        ys = policy.replay(by_net(x.reshape(L, C, N, -1)), state, start, steps=stepping)
+        x = torch.stack(ys).movedim(1, 2).reshape(L * C * N, -1)
+    inputs = (x, obs, now(u), peers, mask, receivers)
+    if picked is not None:
+        rows = picked.reshape(-1)
+        inputs = tuple(t[rows] for t in inputs)
+    if inputs[0].shape[0]:
+        logits, values = policy.heads(*inputs)
+    else:  # no decision among these rows
+        logits, values = x.new_zeros((0, 0)), x.new_zeros((0,))
     return ChunkOutput(logits, values, aux)
 
 
@@ -342,35 +348,47 @@ def forward_decision_chunks(
     memory is replayed over each chunk from the state the rollout stored before its first
     decision, zeroed where a trajectory started since the chunk's previous decision
     (``started``: (T, E, N) running count of trajectory starts). Rows come position-major."""
-    # Longest chunks first: the chunks still running at position p are then the first
-    # ``live[p]``, as in a packed sequence, and each position is one contiguous block of rows.
-    table = table[np.argsort(-(table >= 0).sum(axis=1), kind="stable")]
-    table = table[:, (table >= 0).any(axis=0)]
-    live = (table >= 0).sum(axis=0)
-    rows = np.concatenate([table[: live[p], p] for p in range(table.shape[1])])
+    # Each net's chunks in slots, longest first: the slots still running at position p are
+    # then the first ``live[p]`` of every net, as in a packed sequence, and one batched
+    # replay steps all the nets' memories (:meth:`CommPolicy.replay`).
+    G = len(policy.nets)
+    lengths = (table >= 0).sum(axis=1)
+    net = s.index[table[:, 0], 2] if G > 1 else np.zeros(len(table), dtype=np.int64)
+    order = np.lexsort((-lengths, net))
+    table, lengths, net = table[order], lengths[order], net[order]
+    counts = np.bincount(net, minlength=G)
+    slot = np.arange(len(table)) - np.repeat(np.cumsum(counts) - counts, counts)
+    L, R = int(lengths.max()), int(counts.max())
+    grid = np.full((L, G, R), -1, dtype=np.int64)  # the sample id in each (position, net, slot)
+    grid[:, net, slot] = table[:, :L].T
+    real = grid >= 0
+    rows = grid[real]  # position-major
+    live = [int(n) for n in real.sum(axis=2).max(axis=1)]
     idx = s.index[rows]
     t, e, i = (torch.from_numpy(idx[:, c]) for c in range(3))
     obs = ro.obs[t + 1, e, i]
     _, z, u = policy.sense(obs, i)
     peers, mask = _peer_messages(policy, ro, t, e, i)
     x = policy.context(z, obs, u, peers, mask, i)
-    begin = np.r_[0, np.cumsum(live)]
-    first = slice(0, int(live[0]))
-    state = ro.state[t[first], e[first], i[first]]
-    ys, prev_t = [], t[first]
-    for p in range(table.shape[1]):
-        block = slice(int(begin[p]), int(begin[p + 1]))
-        tp, ep, ip = t[block], e[block], i[block]
-        if p == 0:
-            start = ro.start[tp, ep, ip]
-        else:  # a trajectory started after the previous decision, up to and with this one
-            prev = prev_t[: int(live[p])]
-            start = started[tp, ep, ip] > started[prev, ep, ip]
-            state = state[: int(live[p])]
-        y, state = policy.remember(x[block], state, start, ip)
-        ys.append(y)
-        prev_t = tp
-    logits, values = policy.heads(torch.cat(ys), obs, u, peers, mask, i)
+    # rows -> slots, with an appended zero row for the empty ones
+    where = np.full(grid.shape, len(rows), dtype=np.int64)
+    where[real] = np.arange(len(rows))
+    where = torch.from_numpy(where)
+    padded = torch.index_select(torch.cat([x, x.new_zeros((1, x.shape[1]))]), 0, where.reshape(-1))
+    first = s.index[np.maximum(grid[0], 0)]  # (G, R, 3): each slot's first decision
+    ft, fe, fi = (torch.from_numpy(first[..., c]) for c in range(3))
+    state = ro.state[ft, fe, fi] * torch.from_numpy(real[0])[..., None]
+    slot_t = torch.from_numpy(s.index[np.maximum(grid, 0), 0])  # (L, G, R)
+    count = started[slot_t, fe[None], fi[None]]
+    # a trajectory started after the slot's previous decision, up to and with this one
+    start = torch.cat([ro.start[ft, fe, fi][None], count[1:] > count[:-1]])
+    ys = policy.replay(padded.reshape(L, G, R, -1).movedim(1, 0), state, start, live)
+    # slot (p, g, k) of position p's block of G x live[p] outputs
+    offset = np.r_[0, np.cumsum([G * n for n in live])][:-1]
+    p, g, k = np.nonzero(real)
+    out = torch.from_numpy(offset[p] + g * np.asarray(live)[p] + k)
+    y = torch.index_select(torch.cat([step.reshape(-1, step.shape[-1]) for step in ys]), 0, out)
+    logits, values = policy.heads(y, obs, u, peers, mask, i)
     return logits, values, torch.from_numpy(rows)
 
 

@@ -210,18 +210,23 @@ def test_a_config_that_cannot_run_is_refused_in_one_line(env, sets, message):
                               overrides=[s for s in sets if s != "method=aecomm"]))  # fmt: skip
 
 
-@pytest.mark.parametrize("delay", [1, 0])
+@pytest.mark.parametrize(
+    "delay, memory", [(1, "none"), (0, "none"), (1, "gru"), (0, "lstm")]
+)
 @pytest.mark.parametrize("method", ["aecomm-dial", "cacl"])
-def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, delay):
+def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, delay, memory):
     """Before any update, the update's forward passes (sequence chunks and single samples) give
     the log-probabilities the rollout acted with: the peers' messages they recompute are the
     ones read in the rollout, at the rollout's timing (t - 1, or t with delay 0), with the same
-    DIAL noise and masks."""
+    DIAL noise and masks; a memory replayed over the chunk from the rollout's stored state
+    (shared, and one per agent: CACL) steps as the rollout's did."""
     from policies.checkpoint import build_policy
     from policies.rollout import Runner, collect_rollout, masked_log_probs
     from policies.trainer import forward_chunks, forward_samples
 
-    cfg = make_config("pp-7x7", method, overrides=[*TINY, f"methods.comm.delay={delay}"])
+    cfg = make_config("pp-7x7", method, overrides=[*TINY, f"methods.comm.delay={delay}",
+                                                   f"policy.memory={memory}"])  # fmt: skip
+    torch.manual_seed(0)  # the weights, so the episodes below, whatever ran before
     policy = build_policy(cfg)
     env = cfg.spec().make(3, 2)
     runner = Runner(cfg.spec(), env, policy, noise_std=2.0)
@@ -236,6 +241,8 @@ def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, del
         logp, _ = masked_log_probs(out.logits.reshape(-1, out.logits.shape[-1]))
         picked = logp.gather(1, actions.reshape(-1, 1))[:, 0].reshape(rollout_logp.shape)
         torch.testing.assert_close(picked, rollout_logp, atol=1e-5, rtol=1e-5)
+        if memory != "none":  # a single sample has no memory to replay
+            return
         idx = np.argwhere(np.ones(rollout_logp.shape, dtype=bool))
         logits, _ = forward_samples(policy, ro, idx)
         logp, _ = masked_log_probs(logits)
@@ -297,8 +304,9 @@ def test_a_warehouse_memory_steps_at_the_robots_decisions_only():
     assert (ro.state[1:][stepped] - ro.state[:-1][stepped]).abs().sum(-1).min() > 0
 
 
-@pytest.mark.parametrize("method", ["scalecomm", "dial", "cacl"])
-def test_decision_chunks_replay_the_rollouts_probabilities(method):
+@pytest.mark.parametrize("method, memory", [("scalecomm", "gru"), ("dial", "gru"),
+                                            ("cacl", "gru"), ("cacl", "lstm")])  # fmt: skip
+def test_decision_chunks_replay_the_rollouts_probabilities(method, memory):
     """A memory stepping at decisions is replayed over chunks of one robot's decisions (2 here,
     so state crosses chunks through the rollout's stored states, and episodes end between
     decisions): every trainable decision once, with the log-probabilities and values the
@@ -307,7 +315,7 @@ def test_decision_chunks_replay_the_rollouts_probabilities(method):
     from policies.rollout import Runner, collect_rollout, masked_log_probs
     from policies.trainer import decision_chunks, forward_decision_chunks, trainable_samples
 
-    cfg = make_config("warehouse", method, overrides=[*WAREHOUSE, "policy.memory=gru"])
+    cfg = make_config("warehouse", method, overrides=[*WAREHOUSE, f"policy.memory={memory}"])
     policy = build_policy(cfg)
     runner = Runner(cfg.spec(), cfg.spec().make(2, 3), policy, noise_std=0.5)
     ro = collect_rollout(runner, policy, 30, torch.Generator().manual_seed(1), 0.5)
