@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from policies.benchmarks import FIGURE_ENVS, ITERATIONS, MEMORY, PAPER, label
-from policies.figure import RunHistory, final_scores, run_history
+from policies.figure import RunHistory, checkpoint_score, final_scores, run_history
 from sim_world.marl import benchmark
 from sim_world.stats import mean_ci
 
@@ -150,26 +150,32 @@ class Reproduction:
     anchor: Anchor
     runs: list[RunHistory] = field(default_factory=list)
     """Matching runs, finished or still training."""
+    episodes: int | None = None
+    """Score each seed's final policy on this many held-out episodes (and the rule on the same
+    ones); None: the mean of its last evaluations (:func:`policies.figure.final_scores`)."""
 
     @property
     def scores(self) -> list[float]:
         """The finished seeds' final scores (a seed still training has no final score yet)."""
-        return final_scores([r for r in self.runs if r.finished], self.anchor.env)
+        finished = [r for r in self.runs if r.finished]
+        if self.episodes:
+            return [checkpoint_score(r.path, self.episodes) for r in finished]
+        return final_scores(finished, self.anchor.env)
 
     @property
     def training(self) -> int:
         return sum(not r.finished for r in self.runs)
 
 
-def reproductions(roots, anchors=ANCHORS) -> list[Reproduction]:
+def reproductions(roots, anchors=ANCHORS, episodes: int | None = None) -> list[Reproduction]:
     """Each anchor with its matching runs under ``roots`` (``<root>/<env>/<method>-<memory>/
-    seed<k>``)."""
+    seed<k>``); ``episodes``: see :attr:`Reproduction.episodes`."""
     import yaml
 
     out = []
     order = {env: k for k, env in enumerate(FIGURE_ENVS)}
     for anchor in sorted(anchors, key=lambda a: order.get(a.env, len(order))):
-        found = Reproduction(anchor)
+        found = Reproduction(anchor, episodes=episodes)
         if anchor.method is not None:
             wanted = protocol(anchor.env) + anchor.settings
             for root in roots:
@@ -186,11 +192,11 @@ def reproductions(roots, anchors=ANCHORS) -> list[Reproduction]:
     return out
 
 
-def rule_score(run: RunHistory) -> tuple[str, float] | None:
+def rule_score(run: RunHistory, episodes: int | None = None) -> tuple[str, float] | None:
     """(name, score) of the benchmark's best rule without messages
-    (:data:`sim_world.marl.rules.NO_MESSAGE_RULE`) on the run's own held-out episodes, in the
-    figure's units: the level a learned row must beat to have learned anything a simple rule
-    does not do. None for an env without such a rule."""
+    (:data:`sim_world.marl.rules.NO_MESSAGE_RULE`) on the run's own held-out episodes (or on
+    ``episodes`` of them), in the figure's units: the level a learned row must beat to have
+    learned anything a simple rule does not do. None for an env without such a rule."""
     import yaml
 
     from policies.evaluate import rule_episodes, summarise
@@ -204,7 +210,7 @@ def rule_score(run: RunHistory) -> tuple[str, float] | None:
     if rule is None:
         return None
     spec = cfg.spec()
-    stats = rule_episodes(rule, spec, cfg.eval_episodes or 1_000)
+    stats = rule_episodes(rule, spec, episodes or cfg.eval_episodes or 1_000)
     name = rule.__name__.replace("_", "-")
     return name, summarise(stats, spec.metric)["mean"] * benchmark(cfg.env).scale
 
@@ -223,10 +229,16 @@ def goal_cell(anchor: Anchor, mean: float) -> str:
 
 def table(found: list[Reproduction]) -> str:
     """Markdown: one line per anchor, published beside ours."""
+    episodes = next((rep.episodes for rep in found if rep.episodes), None)
+    scored = (
+        f"; each seed's final policy on {episodes:,} held-out episodes"
+        if episodes
+        else "; each seed's last evaluations"
+    )
     lines = [
-        "| benchmark | published row | source | published | ours: runs | seeds | ours (mean ± 95 % "
-        "CI) | ours - published | the rule without messages, same held-out episodes | goal | "
-        "note |",
+        f"| benchmark | published row | source | published | ours: runs | seeds | ours (mean ± "
+        f"95 % CI{scored}) | ours - published | the rule without messages, same held-out "
+        "episodes | goal | note |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rules: dict[str, str] = {}  # the rule's cell, once per env and held-out episodes
@@ -252,9 +264,9 @@ def table(found: list[Reproduction]) -> str:
                 diff = "" if a.value is None else f"{m - a.value:+.1f}"
                 goal = goal_cell(a, m)
                 first = next(r for r in rep.runs if r.finished)
-                key = (Path(first.path) / "config.yaml").read_text()
+                key = (Path(first.path) / "config.yaml").read_text() + f"{rep.episodes}"
                 if key not in rules:
-                    found_rule = rule_score(first)
+                    found_rule = rule_score(first, rep.episodes)
                     rules[key] = (
                         "" if found_rule is None else f"{found_rule[0]}: {found_rule[1]:.1f}"
                     )

@@ -649,13 +649,17 @@ def anchors_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ancho
                         "settings")  # fmt: skip
     parser.add_argument("--out", help="also write the markdown table to this file")
     parser.add_argument("--plot", help="PNG of the anchors that have a published number")
+    parser.add_argument("--episodes", type=count(), help="score each finished seed's final "
+                        "policy on this many held-out episodes, and the rule on the same ones "
+                        "(default: the mean of its last evaluations, each on the run's own "
+                        "eval_episodes); cached in the run's final_eval.json")  # fmt: skip
     args = parse(parser, argv)
 
     def body() -> int:
         missing = [root for root in args.runs if not Path(root).is_dir()]
         if missing:
             raise ValueError(f"no run directory {missing[0]}")
-        found = reproductions(args.runs)
+        found = reproductions(args.runs, episodes=args.episodes)
         text = table(found)
         if args.out:
             Path(args.out).write_text(text)

@@ -103,47 +103,55 @@ def final_scores(histories: list[list[dict]], env: str) -> list[float]:
     return out
 
 
-WORTH_FILE = "message_worth.json"
-"""Cache of :func:`message_worth` in a run's folder, for its checkpoint's iteration."""
+FINAL_EVAL_FILE = "final_eval.json"
+"""Cache of :func:`checkpoint_score` in a run's folder, for its checkpoint's iteration."""
 
 
-def message_worth(run: Path) -> tuple[float, float] | None:
-    """(score with messages, score with every peer masked) of the run's final policy (its
-    checkpoint) on the run's own held-out episodes (``eval_episodes``, greedy or sampled as it
-    evaluated), in the figure's units; None for a method that sends nothing or a run without a
-    checkpoint. Both evaluations play the same episodes from the same seed, so the difference is
-    the messages'. Cached in the run's ``message_worth.json`` until the checkpoint moves on."""
+def checkpoint_score(run: Path, episodes: int | None = None, masked: bool = False) -> float | None:
+    """The score of the run's final policy (its checkpoint) on ``episodes`` held-out episodes
+    (default the run's own ``eval_episodes``; greedy or sampled as it evaluated), in the
+    figure's units; with ``masked`` every peer's message masked. None for a run without a
+    checkpoint. The episodes are the held-out set's (:func:`policies.evaluate.held_out_batches`):
+    10,000 of them hold a run's 1,000 (their first batch) and pin a success rate that 1,000 give
+    to about ± 3 points. Cached in the run's ``final_eval.json`` until the checkpoint moves
+    on."""
     ckpt_path = Path(run) / "checkpoint.pt"
     if not ckpt_path.is_file():
         return None
     from policies.checkpoint import config_of, load_checkpoint, load_trained
 
-    cache = Path(run) / WORTH_FILE
+    cache = Path(run) / FINAL_EVAL_FILE
     iteration = int(load_checkpoint(ckpt_path)["iteration"])
-    if cache.is_file():
-        kept = json.loads(cache.read_text())
-        if kept.get("iteration") == iteration:
-            return None if kept["read"] is None else (kept["read"], kept["masked"])
+    kept = json.loads(cache.read_text()) if cache.is_file() else {}
+    if kept.get("iteration") != iteration:
+        kept = {"iteration": iteration, "scores": {}}
     policy, ckpt = load_trained(ckpt_path)
-    result = None
-    if policy.sends:
+    cfg = config_of(ckpt)
+    episodes = episodes or cfg.eval_episodes or 1_000
+    key = f"{episodes}/{'masked' if masked else 'read'}"
+    if key not in kept["scores"]:
         from policies.evaluate import run_episodes, summarise
 
-        cfg = config_of(ckpt)
         spec = cfg.spec()
-        episodes = cfg.eval_episodes or 1_000
-        scale = benchmark(cfg.env).scale
+        stats = run_episodes(policy, spec, episodes, greedy=cfg.eval_greedy, mask_peers=masked)
+        kept["scores"][key] = summarise(stats, spec.metric)["mean"] * benchmark(cfg.env).scale
+        cache.write_text(json.dumps(kept, indent=1) + "\n")
+    return kept["scores"][key]
 
-        def score(masked: bool) -> float:
-            stats = run_episodes(policy, spec, episodes, greedy=cfg.eval_greedy, mask_peers=masked)
-            return summarise(stats, spec.metric)["mean"] * scale
 
-        result = (score(False), score(True))
-    kept = {"iteration": iteration, "read": None, "masked": None}
-    if result is not None:
-        kept.update(read=result[0], masked=result[1])
-    cache.write_text(json.dumps(kept, indent=1) + "\n")
-    return result
+def message_worth(run: Path) -> tuple[float, float] | None:
+    """(score with messages, score with every peer masked) of the run's final policy on the
+    run's own held-out episodes (:func:`checkpoint_score`); None for a method that sends nothing
+    or a run without a checkpoint. Both evaluations play the same episodes from the same seed,
+    so the difference is the messages'."""
+    ckpt_path = Path(run) / "checkpoint.pt"
+    if not ckpt_path.is_file():
+        return None
+    from policies.checkpoint import load_trained
+
+    if not load_trained(ckpt_path)[0].sends:
+        return None
+    return checkpoint_score(run), checkpoint_score(run, masked=True)
 
 
 def worth_cell(histories: list[list[dict]], env: str) -> str:

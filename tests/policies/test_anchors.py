@@ -23,7 +23,7 @@ def _run(root, method, seed, successes, team_reward=0.0, iterations=BUDGET, memo
     """A run folder: its config (as the trainer dumps it, nested) and evaluations ending at
     iteration ``last``."""
     d = root / "tj-easy" / f"{method}-gru" / f"seed{seed}"
-    d.mkdir(parents=True)
+    d.mkdir(parents=True, exist_ok=True)
     config = {"env": "tj-easy", "iterations": iterations, "team_reward": team_reward,
               "policy": {"memory": memory}, "eval_episodes": 50}  # fmt: skip
     (d / "config.yaml").write_text(yaml.safe_dump(config))
@@ -106,3 +106,39 @@ def test_a_rule_plays_the_same_held_out_episodes_as_a_policys_evaluation():
     assert stats == by_hand
     other = play(all_gas, spec.make(40, EVAL_SEEDS["grid"] + 1), np.random.default_rng(0))
     assert other != stats  # another seed: other episodes
+
+
+def test_anchors_on_more_episodes_score_each_seeds_final_policy_and_the_rule_on_them(tmp_path):
+    """``--episodes N``: a finished seed's score is its final policy (the checkpoint) on N
+    held-out episodes, not its last evaluations; the rule plays the same N; the score is cached
+    in the run's final_eval.json until the checkpoint moves on."""
+    from policies.checkpoint import load_trained
+    from policies.cli import train_main
+    from policies.evaluate import run_episodes
+    from policies.figure import FINAL_EVAL_FILE, checkpoint_score
+
+    run = tmp_path / "tj-easy" / "none-gru" / "seed0"
+    argv = ["--env", "tj-easy", "--method", "none", "--recurrent", "--out", str(run),
+            "--no-progress", "--iterations", "1", "--set", "num_envs=2", "--set",
+            "rollout_steps=8", "--set", "seq_len=4", "--set", "eval_episodes=0",
+            "--set", "tensorboard=false"]  # fmt: skip
+    assert train_main(argv) == 0
+    # as if at the sources' budget, its last evaluations at 50 % (what --episodes replaces)
+    for name in ("config.yaml", "progress.csv"):
+        (run / name).unlink()
+    _run(tmp_path, "none", 0, [0.5] * 3)
+
+    assert _row(table(reproductions([tmp_path])), "IC (independent")[6].startswith("50.0")
+    text = table(reproductions([tmp_path], episodes=60))
+    policy, ckpt = load_trained(run / "checkpoint.pt")
+    spec = env_spec("tj-easy")
+    direct = np.mean([e["success"] for e in run_episodes(policy, spec, 60)]) * 100
+    gas = np.mean([e["success"] for e in rule_episodes(all_gas, spec, 60)]) * 100
+    ic = _row(text, "IC (independent")
+    assert ic[6] == f"{direct:.1f} (one seed) [{direct:.1f}]"
+    assert ic[8] == f"all-gas: {gas:.1f}"
+    assert "final policy on 60 held-out episodes" in text.splitlines()[0]
+    cached = (run / FINAL_EVAL_FILE).stat().st_mtime_ns
+    assert checkpoint_score(run, 60) == direct
+    assert (run / FINAL_EVAL_FILE).stat().st_mtime_ns == cached  # not evaluated again
+    assert anchors_main(["--runs", str(tmp_path), "--episodes", "0"]) == 2

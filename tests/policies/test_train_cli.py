@@ -288,7 +288,7 @@ def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_p
     cached until the checkpoint moves on. A policy that cannot hear its peers (reader weights
     zeroed) is worth exactly 0; one that hears them loudly is not, so the mask is applied."""
     from policies.checkpoint import load_checkpoint
-    from policies.figure import WORTH_FILE, message_worth
+    from policies.figure import FINAL_EVAL_FILE, message_worth
 
     tiny = [a if a != "eval_episodes=2" else "eval_episodes=24" for a in TINY]
     for method in ("none", "aecomm"):
@@ -305,7 +305,7 @@ def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_p
             weights[key] = torch.randn_like(weights[key]) * scale
         state["policy_state"] = weights
         torch.save(state, ckpt_path)
-        (run / WORTH_FILE).unlink(missing_ok=True)
+        (run / FINAL_EVAL_FILE).unlink(missing_ok=True)
 
     with_reader(0.0)
     read, masked = message_worth(run)
@@ -317,9 +317,9 @@ def test_the_tables_message_worth_is_the_final_policy_with_against_without_its_p
     assert "messages' worth per seed" in text
     assert f"| {read - masked:+.1f} |" in text  # higher is better on pp-7x7
     assert "| no communication | 1 |" in text and text.count("| - |") == 1
-    cached = (run / WORTH_FILE).stat().st_mtime_ns
+    cached = (run / FINAL_EVAL_FILE).stat().st_mtime_ns
     assert message_worth(run) == (read, masked)
-    assert (run / WORTH_FILE).stat().st_mtime_ns == cached  # not evaluated again
+    assert (run / FINAL_EVAL_FILE).stat().st_mtime_ns == cached  # not evaluated again
     assert "messages' worth" not in table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"])
     (run / "config.yaml").write_text("iterations: 5\n")  # more planned: still training
     text = table(load_runs(tmp_path, envs=["pp-7x7"]), envs=["pp-7x7"], worth=True)

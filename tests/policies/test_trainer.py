@@ -210,9 +210,7 @@ def test_a_config_that_cannot_run_is_refused_in_one_line(env, sets, message):
                               overrides=[s for s in sets if s != "method=aecomm"]))  # fmt: skip
 
 
-@pytest.mark.parametrize(
-    "delay, memory", [(1, "none"), (0, "none"), (1, "gru"), (0, "lstm")]
-)
+@pytest.mark.parametrize("delay, memory", [(1, "none"), (0, "none"), (1, "gru"), (0, "lstm")])
 @pytest.mark.parametrize("method", ["aecomm-dial", "cacl"])
 def test_the_update_recomputes_the_rollouts_own_action_probabilities(method, delay, memory):
     """Before any update, the update's forward passes (sequence chunks and single samples) give
