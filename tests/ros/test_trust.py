@@ -165,7 +165,9 @@ def test_an_agent_killed_and_started_again_rejoins(procs, ros_env, policy, mode)
     # and does not wait for it: well within the 30 s action_timeout a lockstep sim would wait
     assert _advancing(ros_env, timeout=15.0)
     procs(*agent, "1")
-    poll_until(lambda: len(_fleet(ros_env).get("live", [])) == 3, 60, "amr_1 live again")
+    # a restart does what the first start did (a process, torch, the policy, discovery): the
+    # same 90 s; with 60 it timed out once in a full suite on two loaded cores (CI run 32)
+    poll_until(lambda: len(_fleet(ros_env).get("live", [])) == 3, 90, "amr_1 live again")
     step = _kpi_step(ros_env)
     poll_until(
         lambda: _latched_json(ros_env, "/amr_1/agent/status").get("decisions", 0) > 0,
