@@ -44,6 +44,7 @@ import subprocess  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -60,7 +61,7 @@ def new_run(
     iterations: int,
     memory: str = "none",
     layout: str | None = None,
-    sets: tuple[str, ...] = (),
+    sets: Sequence[str] = (),
 ) -> dict:
     """Mean split of ``iterations`` iterations of the one trainer (this process); ``layout``
     a warehouse preset, ``sets`` key=value config overrides."""
@@ -126,24 +127,14 @@ def old_run(tree: Path, env: str, method: str, iterations: int) -> dict:
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def new_run_child(
-    env: str,
-    method: str,
-    iterations: int,
-    memory: str = "none",
-    layout: str | None = None,
-    sets: tuple[str, ...] = (),
-    tree: Path | None = None,
-) -> dict:
-    """:func:`new_run` in a fresh child process (of ``tree``'s trainer, default this one's),
-    as the former trainer's runs are: run after run in one process, the one trainer's CPU per
-    step crept up by up to 40 % (allocator and caches), which made the pairs compare a worn
-    process with fresh ones."""
-    spec = {"env": env, "method": method, "iterations": iterations, "memory": memory,
-            "layout": layout, "sets": list(sets)}  # fmt: skip
+def new_run_child(settings: dict, tree: Path | None = None) -> dict:
+    """:func:`new_run` (``settings``: its keyword arguments) in a fresh child process of
+    ``tree``'s trainer (default this one's), as the former trainer's runs are: run after run in
+    one process, the one trainer's CPU per step crept up by up to 40 % (allocator and caches),
+    which made the pairs compare a worn process with fresh ones."""
     run = subprocess.run(
-        [sys.executable, __file__, "--child", json.dumps(spec)], cwd=tree or ROOT, check=True,
-        capture_output=True, text=True,
+        [sys.executable, __file__, "--child", json.dumps(settings)], cwd=tree or ROOT,
+        check=True, capture_output=True, text=True,
         env={**os.environ, "TRAINER_SPEED_TREE": str(tree or ROOT)},
     )  # fmt: skip
     return json.loads(run.stdout.strip().splitlines()[-1])
@@ -175,11 +166,10 @@ def main(argv=None) -> int:
     parser.add_argument("--child", help=argparse.SUPPRESS)  # a JSON of new_run's arguments
     args = parser.parse_args(argv)
     if args.child:
-        spec = json.loads(args.child)
-        spec["sets"] = tuple(spec["sets"])
-        print(json.dumps(new_run(**spec)))
+        print(json.dumps(new_run(**json.loads(args.child))))
         return 0
-    settings = (args.memory, args.layout, tuple(args.set))
+    settings = {"env": args.env, "method": args.method, "iterations": args.iterations,
+                "memory": args.memory, "layout": args.layout, "sets": args.set}  # fmt: skip
     if args.against:
         out = {"env": args.env, "method": args.method, "memory": args.memory,
                "layout": args.layout, "sets": args.set, "against": str(args.against),
@@ -190,8 +180,7 @@ def main(argv=None) -> int:
             # a pair ran about 11 % slower than the second, tree against the same tree.
             first_here = pair % 2 == 0
             trees = (None, args.against) if first_here else (args.against, None)
-            times = [new_run_child(args.env, args.method, args.iterations, *settings, tree)
-                     for tree in trees]  # fmt: skip
+            times = [new_run_child(settings, tree) for tree in trees]
             a, b = times if first_here else times[::-1]
             ratios.append(per_step(a) / per_step(b))
             print(f"  pair: this tree {a['cpu_s']:.2f} CPU-s / iteration (update "
@@ -205,7 +194,7 @@ def main(argv=None) -> int:
         return 0
     out: dict = {"env": args.env, "method": args.method, "old_method": args.old_method,
                  "load": os.getloadavg()[0]}  # fmt: skip
-    new = new_run(args.env, args.method, args.iterations, *settings)
+    new = new_run(**settings)
     out["new"] = new
     print(f"{args.env} {args.method}: {new['env_steps']} env steps per iteration, mean of "
           f"{args.iterations} iterations")  # fmt: skip
@@ -215,7 +204,7 @@ def main(argv=None) -> int:
     print(f"  {'total':>10}: {new['time/iteration_s']:6.2f} s/iteration "
           f"({new['env_steps'] / new['time/iteration_s']:.0f} env steps/s)")  # fmt: skip
     if args.recurrent:
-        gru = new_run(args.env, args.method, args.iterations, "gru", *settings[1:])
+        gru = new_run(**{**settings, "memory": "gru"})
         out["gru"] = gru
         print(f"  GRU: {gru['time/iteration_s']:.2f} s/iteration = "
               f"{gru['time/iteration_s'] / new['time/iteration_s']:.2f} x feed-forward "
@@ -223,7 +212,7 @@ def main(argv=None) -> int:
     if args.old_tree:
         ratios = []
         for _ in range(args.pairs):
-            a = new_run_child(args.env, args.method, args.iterations, *settings)
+            a = new_run_child(settings)
             b = old_run(args.old_tree, args.env, args.old_method or args.method, args.iterations)
             ratios.append(per_step(a) / per_step(b))
             print(f"  pair: new {per_step(a) * 1e3:.3f} ms CPU / env step, old "

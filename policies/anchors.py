@@ -227,18 +227,20 @@ def goal_cell(anchor: Anchor, mean: float) -> str:
     return f">= {amount:g}: {'met' if met else 'not met'}"
 
 
+def scoring(found: list[Reproduction]) -> str:
+    """How the seeds' scores were taken, for the table's header and the plot's title."""
+    episodes = next((rep.episodes for rep in found if rep.episodes), None)
+    if episodes:
+        return f"each seed's final policy on {episodes:,} held-out episodes"
+    return "each seed's last evaluations"
+
+
 def table(found: list[Reproduction]) -> str:
     """Markdown: one line per anchor, published beside ours."""
-    episodes = next((rep.episodes for rep in found if rep.episodes), None)
-    scored = (
-        f"; each seed's final policy on {episodes:,} held-out episodes"
-        if episodes
-        else "; each seed's last evaluations"
-    )
     lines = [
         f"| benchmark | published row | source | published | ours: runs | seeds | ours (mean ± "
-        f"95 % CI{scored}) | ours - published | the rule without messages, same held-out "
-        "episodes | goal | note |",
+        f"95 % CI; {scoring(found)}) | ours - published | the rule without messages, same "
+        "held-out episodes | goal | note |",
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     rules: dict[str, str] = {}  # the rule's cell, once per env and held-out episodes
@@ -313,8 +315,8 @@ def plot(found: list[Reproduction], path: str | Path) -> Path:
         axis.grid(alpha=0.3, axis="x")
         unique = dict(zip(*reversed(axis.get_legend_handles_labels()), strict=True))
         axis.legend(unique.values(), unique.keys(), fontsize=7, loc="best")
-    fig.suptitle("Published anchors and our runs at the sources' budget (x: each seed)",
-                 fontsize=10)  # fmt: skip
+    fig.suptitle("Published anchors and our runs at the sources' budget (x: each seed; "
+                 f"{scoring(found)})", fontsize=10)  # fmt: skip
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -31,7 +31,7 @@ one of its decisions, and the memory steps every step.
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Tuple  # noqa: UP035 - TorchScript needs typing generics
 
@@ -40,7 +40,7 @@ from torch import Tensor, nn
 
 from policies.envs import EnvSpec
 from policies.grid_net import GridBody, GridNetConfig
-from policies.memory import MEMORIES, build_memory, replay
+from policies.memory import MEMORIES, build_memory
 from policies.methods import CommMethod, MethodsConfig, build_method, method_class
 from policies.methods.base import MAX_BITS
 from policies.warehouse_net import WarehouseBody, WarehouseNetConfig
@@ -356,17 +356,11 @@ class CommPolicy(nn.Module):
             ),
         )
 
-    def replay(
-        self,
-        x: Tensor,
-        state: Tensor,
-        start: Tensor,
-        live: Sequence[int] | None = None,
-        steps: Tensor | None = None,
-    ) -> list[Tensor]:
-        """The update's memory over L steps at once (:func:`policies.memory.replay`): ``x``
-        (G, L, R, D) with G the nets (one shared, or one per agent), each with its R rows."""
-        return replay([net.memory for net in self.nets], x, state, start, live, steps)
+    @property
+    def memories(self) -> list[nn.Module]:
+        """Every net's memory core, for the update's batched replay
+        (:func:`policies.memory.replay`: G = one shared, or one per agent)."""
+        return [net.memory for net in self.nets]
 
     def heads(
         self, y: Tensor, obs: Tensor, u: Tensor, peers: Tensor, peer_mask: Tensor, agent: Tensor

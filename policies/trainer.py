@@ -63,6 +63,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from policies.memory import replay
 from policies.methods import AuxBatch
 from policies.policy import CommPolicy
 from policies.rollout import Rollout, Runner, collect_rollout, masked_log_probs
@@ -307,7 +308,7 @@ def forward_chunks(
         stepping = None
         if policy.memory_at_decisions:
             stepping = by_net(policy.nets[0].body.decides(obs).reshape(L, C, N)).movedim(0, 1)
-        ys = policy.replay(by_net(x.reshape(L, C, N, -1)), state, start, steps=stepping)
+        ys = replay(policy.memories, by_net(x.reshape(L, C, N, -1)), state, start, steps=stepping)
         x = torch.stack(ys).movedim(1, 2).reshape(L * C * N, -1)
     inputs = (x, obs, now(u), peers, mask, receivers)
     if picked is not None:
@@ -350,7 +351,7 @@ def forward_decision_chunks(
     (``started``: (T, E, N) running count of trajectory starts). Rows come position-major."""
     # Each net's chunks in slots, longest first: the slots still running at position p are
     # then the first ``live[p]`` of every net, as in a packed sequence, and one batched
-    # replay steps all the nets' memories (:meth:`CommPolicy.replay`).
+    # replay steps all the nets' memories (:func:`policies.memory.replay`).
     G = len(policy.nets)
     lengths = (table >= 0).sum(axis=1)
     net = s.index[table[:, 0], 2] if G > 1 else np.zeros(len(table), dtype=np.int64)
@@ -382,7 +383,7 @@ def forward_decision_chunks(
     count = started[slot_t, fe[None], fi[None]]
     # a trajectory started after the slot's previous decision, up to and with this one
     start = torch.cat([ro.start[ft, fe, fi][None], count[1:] > count[:-1]])
-    ys = policy.replay(padded.reshape(L, G, R, -1).movedim(1, 0), state, start, live)
+    ys = replay(policy.memories, padded.reshape(L, G, R, -1).movedim(1, 0), state, start, live)
     # slot (p, g, k) of position p's block of G x live[p] outputs
     offset = np.r_[0, np.cumsum([G * n for n in live])][:-1]
     p, g, k = np.nonzero(real)

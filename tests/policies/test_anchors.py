@@ -8,7 +8,7 @@ import csv
 import numpy as np
 import yaml
 
-from policies.anchors import ANCHORS, matches, reproductions, table
+from policies.anchors import ANCHORS, matches, reproductions, scoring, table
 from policies.benchmarks import ITERATIONS
 from policies.cli import anchors_main
 from policies.envs import env_spec
@@ -138,6 +138,7 @@ def test_anchors_on_more_episodes_score_each_seeds_final_policy_and_the_rule_on_
     assert ic[6] == f"{direct:.1f} (one seed) [{direct:.1f}]"
     assert ic[8] == f"all-gas: {gas:.1f}"
     assert "final policy on 60 held-out episodes" in text.splitlines()[0]
+    assert scoring(reproductions([tmp_path])) == "each seed's last evaluations"
     cached = (run / FINAL_EVAL_FILE).stat().st_mtime_ns
     assert checkpoint_score(run, 60) == direct
     assert (run / FINAL_EVAL_FILE).stat().st_mtime_ns == cached  # not evaluated again
