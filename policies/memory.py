@@ -97,13 +97,19 @@ def replay(
     core = cores[0]
     G, L, R, _ = x.shape
     if isinstance(core, NoMemory):
-        return [x[:, p, : (R if live is None else live[p])] for p in range(L)]
+        steps_x = x.unbind(1)
+        return [_first_rows(steps_x[p], R if live is None else live[p]) for p in range(L)]
     cells = [c.cell for c in cores]
     w_ih = torch.stack([c.weight_ih for c in cells]).transpose(1, 2)  # (G, D, K)
     w_hh = torch.stack([c.weight_hh for c in cells]).transpose(1, 2)  # (G, H, K)
     b_ih = torch.stack([c.bias_ih for c in cells])[:, None, :]
     b_hh = torch.stack([c.bias_hh for c in cells])[:, None, :]
     gates_x = torch.baddbmm(b_ih, x.reshape(G, L * R, -1), w_ih).reshape(G, L, R, -1)
+    # One view a step through unbind: indexing step p out of gates_x would give each step's
+    # gradient a zeroed buffer of the whole (G, L, R, K) tensor to accumulate into, L of them
+    # a replay (the largest op of a profiled recurrent grid update); unbind's backward stacks
+    # the L gradients once.
+    gates_steps = gates_x.unbind(1)
     keep = (~start).to(state.dtype)
     lstm = isinstance(core, LSTMMemory)
     H = core.hidden if lstm else core.state_dim
@@ -112,18 +118,20 @@ def replay(
     for p in range(L):
         n_live = R if live is None else live[p]
         k = keep[p, :, :n_live, None]
-        h = h[:, :n_live] * k
-        gi, gh = gates_x[:, p, :n_live], torch.baddbmm(b_hh, h, w_hh)
+        h = _first_rows(h, n_live) * k
+        gi, gh = _first_rows(gates_steps[p], n_live), torch.baddbmm(b_hh, h, w_hh)
         if lstm:
-            c = c[:, :n_live] * k
+            c = _first_rows(c, n_live) * k
             i, f, g, o = (gi + gh).chunk(4, dim=-1)
             c_new = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
             h_new = torch.sigmoid(o) * torch.tanh(c_new)
         else:
             # nn.GRUCell's gates, in as few ops as the arithmetic allows (each is an autograd
             # node a step): r, z = sigmoid(.), n = tanh(i_n + r h_n), h' = n + z (h - n)
-            r, z = torch.sigmoid(gi[..., : 2 * H] + gh[..., : 2 * H]).chunk(2, dim=-1)
-            n = torch.tanh(torch.addcmul(gi[..., 2 * H :], r, gh[..., 2 * H :]))
+            # (split, not two slices: a slice's gradient is a zeroed buffer of the whole)
+            (gi_rz, gi_n), (gh_rz, gh_n) = gi.split((2 * H, H), -1), gh.split((2 * H, H), -1)
+            r, z = torch.sigmoid(gi_rz + gh_rz).chunk(2, dim=-1)
+            n = torch.tanh(torch.addcmul(gi_n, r, gh_n))
             h_new = torch.lerp(n, h, z)
         if steps is not None:
             stepped = steps[p, :, :n_live, None]
@@ -135,3 +143,9 @@ def replay(
             c = c_new
         ys.append(h)
     return ys
+
+
+def _first_rows(t: Tensor, n: int) -> Tensor:
+    """The first ``n`` rows (dim 1) of ``t``: ``t`` itself when it has no more, since a slice,
+    even of every row, gives its gradient a zeroed buffer of the whole of ``t``."""
+    return t if t.shape[1] == n else t[:, :n]

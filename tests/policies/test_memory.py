@@ -53,3 +53,26 @@ def test_a_replay_trains_each_memorys_own_weights():
             total = total + y.pow(2).sum()
         total.backward()
         torch.testing.assert_close(core.cell.weight_hh.grad, batched[g], atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["gru", "lstm"])
+def test_a_replays_backward_does_not_zero_the_whole_input_projection_at_every_step(kind):
+    """Taking step p out of the hoisted input projection (G, L, R, K) by indexing gives each
+    step's gradient a zeroed buffer of all L steps to accumulate into: L buffers of the whole
+    a replay, the largest op of a recurrent grid update before. The replay takes its steps
+    through ``unbind`` (one stack in the backward), and none of those buffers is filled."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.manual_seed(2)
+    G, L, R, D, H = 2, 6, 5, 3, 4
+    cores = [build_memory(kind, D, H) for _ in range(G)]
+    x = torch.randn(G, L, R, D, requires_grad=True)
+    state = torch.randn(G, R, cores[0].state_dim)
+    start = torch.zeros(L, G, R, dtype=torch.bool)
+    K = cores[0].cell.weight_ih.shape[0]
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        torch.stack(replay(cores, x, state, start)).sum().backward()
+    whole = [G, L, R, K]
+    filled = [e for e in prof.events() if e.name in ("aten::fill_", "aten::zero_")]
+    assert filled, "the profiler recorded no fill at all (the check would pass vacuously)"
+    assert not [e for e in filled if e.input_shapes and e.input_shapes[0] == whole]
