@@ -233,8 +233,11 @@ def _restore_policy(cfg: TrainConfig, ckpt: dict) -> CommPolicy:
     return policy
 
 
-def resume_state(path: str | Path, iterations: int, progress: bool, command: str) -> TrainState:
-    """Restore a run to continue it up to ``iterations``."""
+def resume_state(
+    path: str | Path, iterations: int, progress: bool, command: str, continuing: bool = True
+) -> TrainState:
+    """Restore a run to continue it up to ``iterations``. ``continuing`` False: only to read it
+    (an export), so it neither says nor records that this code continues it."""
     ckpt = load_checkpoint(path)
     cfg = config_of(ckpt, {"iterations": iterations, "progress": progress})
     policy = _restore_policy(cfg, ckpt)
@@ -251,7 +254,7 @@ def resume_state(path: str | Path, iterations: int, progress: bool, command: str
         state.command = f"{state.command} && {command}" if state.command else command
     state.revisions = [list(r) for r in ckpt.get("revisions", [[0, "unknown"]])]
     note = revision_note(state.revisions, ckpt["iteration"], git_revision())
-    if note:
+    if note and continuing:
         print(f"resume: {Path(path).parent}: {note}", file=sys.stderr, flush=True)
         state.revisions.append([ckpt["iteration"], git_revision()])
     return state

@@ -575,7 +575,7 @@ def export_main(argv: Sequence[str] | None = None, prog: str = "scalecomm export
         ckpt = Path(args.ckpt)
         if not ckpt.is_file():
             raise FileNotFoundError(f"{ckpt}: no training checkpoint there")
-        state = resume_state(ckpt, 0, False, "")
+        state = resume_state(ckpt, 0, False, "", continuing=False)
         if state.spec.kind != "warehouse":
             raise ValueError(
                 f"{ckpt} is a {state.cfg.env} run; only warehouse policies are exported"

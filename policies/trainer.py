@@ -53,6 +53,7 @@ TorchScript file the ROS agent runs, :mod:`policies.export`).
 from __future__ import annotations
 
 import math
+import subprocess
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -774,13 +775,32 @@ def _write_results(state, out: Path) -> None:
         return
     try:
         ck.export_run(state, out / "policy.pt")
+        return
     except RuntimeError as err:  # e.g. TorchScript finds the source edited since start-up
         first = str(err).strip().splitlines()[0] if str(err).strip() else "RuntimeError"
+    # TorchScript compiles from the source files as they are now, which a long run's own
+    # process may no longer match (a checkout switched under it): a fresh interpreter reads
+    # the source and the checkpoint alike.
+    from policies.export import git_revision
+
+    tree = Path(__file__).resolve().parents[1]  # this process's checkout, not an installed one
+    ckpt, policy_file = (out / "checkpoint.pt").resolve(), (out / "policy.pt").resolve()
+    again = [sys.executable, "-m", "policies", "export", "--ckpt", str(ckpt), "--out"]
+    again += [str(policy_file), "--command", state.command]
+    fresh = subprocess.run(again, capture_output=True, text=True, cwd=tree)
+    if fresh.returncode == 0:
         print(
-            f"warning: export failed ({first}); the checkpoint is saved, export it with "
-            f"scalecomm export --ckpt {out / 'checkpoint.pt'} --out {out / 'policy.pt'}",
+            f"export: in this process it failed ({first}); a fresh process exported it with the "
+            f"code now on disk, revision {git_revision(tree)[:12]}",
             file=sys.stderr,
         )
+        return
+    print(
+        f"warning: export failed ({first}; again in a fresh process: "
+        f"{(fresh.stderr.strip().splitlines() or ['?'])[-1]}); the checkpoint is saved, export "
+        f"it with scalecomm export --ckpt {out / 'checkpoint.pt'} --out {out / 'policy.pt'}",
+        file=sys.stderr,
+    )
 
 
 def _progress(cfg: TrainConfig, start: int):

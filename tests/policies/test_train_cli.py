@@ -65,6 +65,36 @@ def test_a_recurrent_warehouse_run_exports_a_file_whose_memory_steps_at_decision
     assert torch.equal(new[0], state[0]) and not torch.allclose(new[1], state[1])
 
 
+def test_a_run_whose_export_fails_in_its_own_process_is_exported_by_a_fresh_one(
+    tmp_path, capsys, monkeypatch
+):
+    """TorchScript compiles from the source files on disk, so a long run whose checkout was
+    switched under it cannot export in its own process; a fresh interpreter does, and exporting
+    a checkpoint another revision trained does not claim to continue it."""
+    from policies import checkpoint
+    from policies.export import load_policy
+
+    def stale_source(state, path):
+        raise RuntimeError("Unknown type name 'CommPolicy':\n  (as if the source changed)")
+
+    monkeypatch.setattr(checkpoint, "export_run", stale_source)
+    out = tmp_path / "run"
+    argv = ["--env", "warehouse", "--method", "cacl", "--layout", "small", "--out", str(out)]
+    assert train_main([*argv, *TINY, "--iterations", "1", "--set", "eval_episodes=0"]) == 0
+    err = capsys.readouterr().err
+    assert "in this process it failed (Unknown type name 'CommPolicy':)" in err
+    assert "a fresh process exported it" in err and "warning" not in err
+    policy = load_policy(out / "policy.pt")
+    assert policy.metadata["method"] == "cacl" and policy.metadata["iterations"] == 1
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    ckpt["revisions"] = [[0, "0123456789abcdef-older"]]
+    torch.save(ckpt, out / "checkpoint.pt")
+    monkeypatch.undo()
+    assert export_main(["--ckpt", str(out / "checkpoint.pt"), "--out", str(tmp_path / "p.pt")]) == 0
+    assert "continued by" not in capsys.readouterr().err
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["revisions"] == ckpt["revisions"]
+
+
 def test_help_lists_the_envs_and_methods(capsys):
     assert train_main(["--help"]) == 0
     text = capsys.readouterr().out
