@@ -233,6 +233,10 @@ class CommPolicy(nn.Module):
         self.memory_at_decisions = bool(self.state_dim and self.nets[0].body.memory_at_decisions)
         """The memory steps at decisions only (:meth:`AgentNet.step_memory`): the update replays
         sequences of decisions (:func:`policies.trainer.forward_decision_chunks`)."""
+        self.decisions_in_obs = bool(self.nets[0].body.memory_at_decisions)
+        """The observation says which rows decide (the warehouse, about one robot step in 13):
+        a step's context, memory and heads run on those rows only, the senders' encoder and
+        wire on every row (:func:`policies.rollout.policy_step`)."""
         self.register_buffer("peers", peer_table(spec.num_agents), persistent=False)
 
     @staticmethod

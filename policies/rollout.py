@@ -145,18 +145,38 @@ def policy_step(
     peers = policy.read_peers(heard).reshape(E * N, P, -1)
     peer_mask = policy.gather_peers(msg_valid).reshape(E * N, P)
     state, start = state.reshape(E * N, -1), start.reshape(E * N)
-    if single:
-        logits, values, new_state = net.decide(flat, z, u, peers, peer_mask, agent, state, start)
+    inputs = (flat, z, u, peers, peer_mask, agent, state, start)
+    if policy.decisions_in_obs:
+        # Only the deciding rows' actions and values are ever read (a robot between decisions
+        # acts with the no-op; the update's returns and losses are at decisions): their
+        # context, memory step and heads are the rest of the step's cost. The others keep
+        # their memory (zeroed where a trajectory starts), as a held memory does.
+        rows = torch.nonzero(policy.nets[0].body.decides(flat)).squeeze(1)
+        logits = flat.new_zeros((E * N, policy.spec.num_actions))
+        values = flat.new_zeros(E * N)
+        new_state = state * (~start).unsqueeze(-1).to(state.dtype)
+        if rows.numel():
+            picked = _decide(policy, tuple(t[rows] for t in inputs))
+            logits[rows], values[rows], new_state[rows] = picked
     else:
-        x = policy.context(z, flat, u, peers, peer_mask, agent)
-        y, new_state = policy.remember(x, state, start, agent, flat)
-        logits, values = policy.heads(y, flat, u, peers, peer_mask, agent)
+        logits, values, new_state = _decide(policy, inputs)
     return StepOutput(
         logits.reshape(E, N, -1),
         values.reshape(E, N),
         sent.reshape(E, N, -1),
         new_state.reshape(E, N, -1),
     )
+
+
+def _decide(policy: CommPolicy, inputs: tuple[Tensor, ...]) -> tuple[Tensor, Tensor, Tensor]:
+    """(logits, values, new state) of rows (obs, z, u, peers, peer mask, agent, state, start)."""
+    obs, z, u, peers, peer_mask, agent, state, start = inputs
+    if len(policy.nets) == 1:
+        return policy.nets[0].decide(obs, z, u, peers, peer_mask, agent, state, start)
+    x = policy.context(z, obs, u, peers, peer_mask, agent)
+    y, new_state = policy.remember(x, state, start, agent, obs)
+    logits, values = policy.heads(y, obs, u, peers, peer_mask, agent)
+    return logits, values, new_state
 
 
 @dataclass

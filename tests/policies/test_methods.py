@@ -46,8 +46,16 @@ def test_dial_channel_is_noisy_sigmoid_in_training_and_hard_bits_at_execution():
 
 
 def _obs(policy, E: int, seed: int = 0) -> torch.Tensor:
+    """Random observations; on the warehouse every robot idle with its first slot valid, so
+    that every row decides (a step runs a robot's heads at its decisions only)."""
     g = torch.Generator().manual_seed(seed)
-    return torch.rand(E, policy.num_agents, policy.spec.obs_dim, generator=g)
+    obs = torch.rand(E, policy.num_agents, policy.spec.obs_dim, generator=g)
+    if policy.decisions_in_obs:
+        body = policy.nets[0].body
+        obs[..., body.idle_index] = 1.0
+        obs[..., body.tasks_end] = 1.0
+        assert body.decides(obs.reshape(-1, obs.shape[-1])).all()
+    return obs
 
 
 @pytest.mark.parametrize("env", ENVS)

@@ -404,3 +404,46 @@ def test_a_run_stopped_while_saving_keeps_its_last_checkpoint(tmp_path, monkeypa
     with pytest.raises(KeyboardInterrupt):
         ck.save_checkpoint(state, path)
     assert load_checkpoint(path)["iteration"] == 1
+
+
+@pytest.mark.parametrize(
+    "method, memory", [("scalecomm", "none"), ("cacl", "gru"), ("none", "lstm")]
+)
+def test_a_warehouse_step_runs_its_heads_on_the_deciding_robots_only_and_holds_the_others(
+    method, memory
+):
+    """The rollout's step computes the context, memory and heads of the robots that decide at
+    this observation only: their logits, values and new states are what computing every robot
+    gives; a robot between decisions keeps its memory (zeroed where its trajectory starts) and
+    its logits are never read (it acts with the no-op)."""
+    from policies.rollout import _decide, policy_step
+    from tests.policies.nets import make_policy
+
+    policy = make_policy(method, memory)
+    E, N = 5, policy.num_agents
+    body = policy.nets[0].body
+    g = torch.Generator().manual_seed(3)
+    obs = torch.rand(E, N, policy.spec.obs_dim, generator=g)
+    deciding = torch.rand(E, N, generator=g) < 0.4
+    deciding[0, 0], deciding[0, 1] = True, False
+    obs[..., body.idle_index] = deciding.float()
+    obs[..., body.tasks_end] = 1.0
+    assert torch.equal(body.decides(obs.reshape(E * N, -1)).reshape(E, N), deciding)
+    sent = torch.randn(E, N, policy.message_dim, generator=g)
+    valid = torch.rand(E, N, generator=g) < 0.7
+    state = torch.randn(E, N, policy.state_dim, generator=g)
+    start = torch.rand(E, N, generator=g) < 0.3
+    out = policy_step(policy, obs, sent, valid, state, start, execute=True)
+
+    flat, agent = obs.reshape(E * N, -1), torch.arange(N).repeat(E)
+    _, z, u = policy.sense(flat, agent)
+    peers = policy.read_peers(sent).reshape(E * N, N - 1, -1)
+    mask = policy.gather_peers(valid).reshape(E * N, N - 1)
+    every = (flat, z, u, peers, mask, agent, state.reshape(E * N, -1), start.reshape(E * N))
+    logits, values, new_state = _decide(policy, every)
+    rows = deciding.reshape(-1)
+    torch.testing.assert_close(out.logits.reshape(E * N, -1)[rows], logits[rows])
+    torch.testing.assert_close(out.values.reshape(-1)[rows], values[rows])
+    torch.testing.assert_close(out.state.reshape(E * N, -1), new_state)
+    held = state * (~start)[..., None].float()
+    assert torch.equal(out.state[~deciding], held[~deciding])
