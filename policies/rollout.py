@@ -133,33 +133,42 @@ def policy_step(
     flat = obs.reshape(E * N, -1)
     noise = None if noise is None else noise.reshape(E * N, -1)
     P = policy.peers.shape[1]
-    single = len(policy.nets) == 1  # the common case, without routing rows to agents' nets
-    if single:
-        net = policy.nets[0]
-        _, z, u = net.sense(flat)
-        sent = net.transmit(u, noise, execute)
+    state, start = state.reshape(E * N, -1), start.reshape(E * N)
+    # Where the observation says who decides (the warehouse), only the deciding rows' actions
+    # and values are ever read (a robot between decisions acts with the no-op; the update's
+    # returns and losses are at decisions): their context, memory step and heads are the rest
+    # of the step's cost, and without messages their encoder too. The others keep their
+    # memory (zeroed where a trajectory starts), as a held memory does.
+    rows = None
+    if policy.decisions_in_obs:
+        rows = torch.nonzero(policy.nets[0].body.decides(flat)).squeeze(1)
+    if rows is not None and not policy.sends:
+        sensed = flat[rows]
+        _, z, u = policy.sense(sensed, agent[rows])
+        sent = flat.new_zeros((E * N, policy.message_dim))
+        inputs = [sensed, z, u, None, None, agent[rows], state[rows], start[rows]]
     else:
-        _, z, u = policy.sense(flat, agent)
-        sent = policy.transmit(u, agent, noise, execute)
+        if len(policy.nets) == 1:  # the common case, without routing rows to agents' nets
+            _, z, u = policy.nets[0].sense(flat)
+            sent = policy.nets[0].transmit(u, noise, execute)
+        else:
+            _, z, u = policy.sense(flat, agent)
+            sent = policy.transmit(u, agent, noise, execute)
+        inputs = [flat, z, u, None, None, agent, state, start]
+        if rows is not None:
+            inputs = [None if t is None else t[rows] for t in inputs]
     heard = sent.reshape(E, N, -1) if policy.message_delay == 0 else prev_sent
     peers = policy.read_peers(heard).reshape(E * N, P, -1)
     peer_mask = policy.gather_peers(msg_valid).reshape(E * N, P)
-    state, start = state.reshape(E * N, -1), start.reshape(E * N)
-    inputs = (flat, z, u, peers, peer_mask, agent, state, start)
-    if policy.decisions_in_obs:
-        # Only the deciding rows' actions and values are ever read (a robot between decisions
-        # acts with the no-op; the update's returns and losses are at decisions): their
-        # context, memory step and heads are the rest of the step's cost. The others keep
-        # their memory (zeroed where a trajectory starts), as a held memory does.
-        rows = torch.nonzero(policy.nets[0].body.decides(flat)).squeeze(1)
+    inputs[3:5] = (peers, peer_mask) if rows is None else (peers[rows], peer_mask[rows])
+    if rows is None:
+        logits, values, new_state = _decide(policy, tuple(inputs))
+    else:
         logits = flat.new_zeros((E * N, policy.spec.num_actions))
         values = flat.new_zeros(E * N)
         new_state = state * (~start).unsqueeze(-1).to(state.dtype)
         if rows.numel():
-            picked = _decide(policy, tuple(t[rows] for t in inputs))
-            logits[rows], values[rows], new_state[rows] = picked
-    else:
-        logits, values, new_state = _decide(policy, inputs)
+            logits[rows], values[rows], new_state[rows] = _decide(policy, tuple(inputs))
     return StepOutput(
         logits.reshape(E, N, -1),
         values.reshape(E, N),
