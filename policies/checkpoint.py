@@ -69,12 +69,6 @@ def freeze_encoder(policy: CommPolicy) -> None:
         p.requires_grad_(False)
 
 
-FOREACH = True
-"""Adam's multi-tensor step (torch's default only on GPUs): the same arithmetic, bit for bit, in
-a few calls for all of a policy's tensors rather than a handful per tensor; a per-robot
-policy's step was 11 % of a medium CACL update (eight networks' parameters, 41 ms a step)."""
-
-
 def make_optimizer(policy: CommPolicy, cfg: TrainConfig) -> torch.optim.Optimizer:
     """Adam; f_theta and W_m at ``encoder_lr_scale`` times the learning rate."""
     enc = {id(p) for p in encoder_parameters(policy)}
@@ -86,7 +80,7 @@ def make_optimizer(policy: CommPolicy, cfg: TrainConfig) -> torch.optim.Optimize
     groups = [g for g in groups if g["params"]]
     for g in groups:
         g["lr"] = cfg.lr * g["lr_scale"]
-    return torch.optim.Adam(groups, lr=cfg.lr, eps=1e-5, foreach=FOREACH)
+    return torch.optim.Adam(groups, lr=cfg.lr, eps=1e-5)
 
 
 def build_policy(cfg: TrainConfig, spec: EnvSpec | None = None) -> CommPolicy:
@@ -254,8 +248,6 @@ def resume_state(
     )  # fmt: skip
     start_training(state)
     state.optimizer.load_state_dict(ckpt["optimizer_state"])
-    for group in state.optimizer.param_groups:  # a checkpoint's groups bring their own setting
-        group["foreach"] = FOREACH
     state.torch_gen.set_state(ckpt["torch_rng"])
     state.rng.bit_generator.state = ckpt["numpy_rng"]
     if command:

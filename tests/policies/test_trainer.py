@@ -138,11 +138,7 @@ def test_a_warehouse_run_writes_cleanrl_logs_tensorboard_export_and_resumes(tmp_
     assert state.iteration == 1  # already there
     from policies.checkpoint import config_of
 
-    for group in ckpt["optimizer_state"]["param_groups"]:  # as saved before the foreach step
-        group["foreach"] = None
-    torch.save(ckpt, out / "checkpoint.pt")
     state = train(config_of(ckpt, {"iterations": 2}), out, resume=True)
-    assert all(g["foreach"] for g in state.optimizer.param_groups)
     ckpt = load_checkpoint(out / "checkpoint.pt")
     assert ckpt["iteration"] == 2 and len(ckpt["history"]) == 2
     assert not torch.equal(before, ckpt["policy_state"]["nets.0.body.actor_query.weight"])
@@ -451,25 +447,3 @@ def test_a_warehouse_step_runs_its_heads_on_the_deciding_robots_only_and_holds_t
     torch.testing.assert_close(out.state.reshape(E * N, -1), new_state)
     held = state * (~start)[..., None].float()
     assert torch.equal(out.state[~deciding], held[~deciding])
-
-
-def test_the_multi_tensor_adam_step_is_the_single_tensor_one_bit_for_bit():
-    """The optimizer's foreach step (a per-robot policy's many tensors in a few calls) changes
-    the cost of a step, not its arithmetic."""
-    from policies.checkpoint import make_optimizer
-    from tests.policies.nets import make_policy
-
-    cfg = make_config("warehouse", "cacl", overrides=WAREHOUSE)
-    a, b = make_policy("cacl", "gru"), make_policy("cacl", "gru")
-    fast, slow = make_optimizer(a, cfg), make_optimizer(b, cfg)
-    for group in slow.param_groups:
-        group["foreach"] = False
-    assert all(g["foreach"] for g in fast.param_groups)
-    g = torch.Generator().manual_seed(0)
-    for _ in range(3):
-        for p, q in zip(a.parameters(), b.parameters(), strict=True):
-            p.grad = torch.randn(p.shape, generator=g)
-            q.grad = p.grad.clone()
-        fast.step()
-        slow.step()
-    assert all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters(), strict=True))
