@@ -151,12 +151,15 @@ def test_list_hz_bw_on_a_20_hz_publisher(procs, talker):
     # ros2 topic bw measures) Fast DDS pads the CDR payload to a multiple of 4 bytes; rclpy's
     # serialize_message does not.
     size = -(-len(serialize_message(make_latent(0))) // 4) * 4
-    hz = procs(*CLI, "hz", "/scalecomm/latent", "--count", "41", "--json")
-    bw = procs(*CLI, "bw", "/scalecomm/latent", "--count", "40", "--json")
+    # The listing runs with the talker alone beside it. With hz and bw started first, it once
+    # found their nodes before the talker's on a loaded machine (CI stop 35): a graph of nodes
+    # that only publish /rosout settled and was printed, correctly for what had been found.
     listing = procs(*CLI, "list")  # it waits for the graph to settle, 10 s at most
-
     assert listing.wait(timeout=30) == 0, listing.output()
     assert "/scalecomm/latent [scalecomm_msgs/msg/LatentMessage]\n" in listing.stdout
+
+    hz = procs(*CLI, "hz", "/scalecomm/latent", "--count", "41", "--json")
+    bw = procs(*CLI, "bw", "/scalecomm/latent", "--count", "40", "--json")
 
     # How close the figures come to the publisher's 20 Hz depends on the free CPU (a busy
     # publisher sends late): bench/topic_tools.py measures that (BENCHMARKS.md "Topic tools").
