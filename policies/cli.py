@@ -615,7 +615,7 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
     parser.add_argument(
         "--message-worth", action="store_true",
         help="also evaluate each run's final policy with every peer masked: what its messages "
-        "are worth (cached in the run's message_worth.json)",
+        "are worth (cached in the run's final_eval.json)",
     )  # fmt: skip
     args = parse(parser, argv)
 
@@ -698,6 +698,33 @@ def ship_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ship") -
     return _run(body)
 
 
+@returns_code
+def archive_main(argv: Sequence[str] | None = None, prog: str = "scalecomm archive") -> int:
+    """Record every finished run under --runs in --to, small enough for git: its config, its
+    evaluation rows, its final policy's scores and its CPU time, without the checkpoint
+    (policies/run_archive.py). `figure` and `anchors` read the records as they read runs."""
+    from policies.run_archive import archive
+
+    parser = OneLineParser(prog=prog, description=archive_main.__doc__)
+    parser.add_argument("--runs", required=True, help="root of the run directories")
+    parser.add_argument("--to", required=True, help="root of the records (e.g. results/NAME)")
+    parser.add_argument("--episodes", type=count(), nargs="+", default=[], metavar="N",
+                        help="also score each final policy on N held-out episodes (as "
+                        "`anchors --episodes N` will ask)")  # fmt: skip
+    args = parse(parser, argv)
+
+    def body() -> int:
+        done = archive(args.runs, args.to, args.episodes)
+        if not done:
+            raise ValueError(f"no runs under {args.runs} (expected folders with progress.csv)")
+        for item in done:
+            where = f" -> {item.record}" if item.record else ""
+            print(f"{item.run}: {item.why}{where}")
+        return 0
+
+    return _run(body)
+
+
 COMMANDS: dict[str, Callable[..., int]] = {
     "train": train_main,
     "ssl": ssl_main,
@@ -707,6 +734,7 @@ COMMANDS: dict[str, Callable[..., int]] = {
     "figure": figure_main,
     "anchors": anchors_main,
     "ship": ship_main,
+    "archive": archive_main,
 }
 
 

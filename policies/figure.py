@@ -110,17 +110,18 @@ FINAL_EVAL_FILE = "final_eval.json"
 def checkpoint_score(run: Path, episodes: int | None = None, masked: bool = False) -> float | None:
     """The score of the run's final policy (its checkpoint) on ``episodes`` held-out episodes
     (default the run's own ``eval_episodes``; greedy or sampled as it evaluated), in the
-    figure's units; with ``masked`` every peer's message masked. None for a run without a
-    checkpoint. The episodes are the held-out set's (:func:`policies.evaluate.held_out_batches`):
+    figure's units; with ``masked`` every peer's message masked. A run's record (no checkpoint:
+    :mod:`policies.run_archive`) gives the scores it was archived with, None for others. The
+    episodes are the held-out set's (:func:`policies.evaluate.held_out_batches`):
     10,000 of them hold a run's 1,000 (their first batch) and pin a success rate that 1,000 give
     to about ± 3 points. Cached in the run's ``final_eval.json`` until the checkpoint moves
     on."""
     ckpt_path = Path(run) / "checkpoint.pt"
+    cache = Path(run) / FINAL_EVAL_FILE
     if not ckpt_path.is_file():
-        return None
+        return archived_score(run, episodes, masked)
     from policies.checkpoint import config_of, load_checkpoint, load_trained
 
-    cache = Path(run) / FINAL_EVAL_FILE
     iteration = int(load_checkpoint(ckpt_path)["iteration"])
     kept = json.loads(cache.read_text()) if cache.is_file() else {}
     if kept.get("iteration") != iteration:
@@ -139,14 +140,35 @@ def checkpoint_score(run: Path, episodes: int | None = None, masked: bool = Fals
     return kept["scores"][key]
 
 
+def archived_score(run: Path, episodes: int | None, masked: bool) -> float | None:
+    """:func:`checkpoint_score` of a run's record (:mod:`policies.run_archive`: no checkpoint,
+    the scores it was archived with); None for a score it was not archived with, or a folder
+    that is no record."""
+    from policies.run_archive import ARCHIVE_FILE
+
+    record, cache = Path(run) / ARCHIVE_FILE, Path(run) / FINAL_EVAL_FILE
+    if not (record.is_file() and cache.is_file()):
+        return None
+    kept = json.loads(cache.read_text())
+    if kept.get("iteration") != json.loads(record.read_text()).get("iteration"):
+        return None
+    if episodes is None:
+        import yaml
+
+        config = yaml.safe_load((Path(run) / "config.yaml").read_text()) or {}
+        episodes = config.get("eval_episodes") or 1_000
+    return kept["scores"].get(f"{episodes}/{'masked' if masked else 'read'}")
+
+
 def message_worth(run: Path) -> tuple[float, float] | None:
     """(score with messages, score with every peer masked) of the run's final policy on the
     run's own held-out episodes (:func:`checkpoint_score`); None for a method that sends nothing
     or a run without a checkpoint. Both evaluations play the same episodes from the same seed,
     so the difference is the messages'."""
     ckpt_path = Path(run) / "checkpoint.pt"
-    if not ckpt_path.is_file():
-        return None
+    if not ckpt_path.is_file():  # a record: a method that sends was archived with both
+        read, masked = archived_score(run, None, False), archived_score(run, None, True)
+        return None if read is None or masked is None else (read, masked)
     from policies.checkpoint import load_trained
 
     if not load_trained(ckpt_path)[0].sends:

@@ -61,6 +61,10 @@ VERBS: dict[str, tuple[str, str]] = {
         "policies.cli:ship_main",
         "test the throughput table's best policy against the shipped one; --write ships it",
     ),
+    "archive": (
+        "policies.cli:archive_main",
+        "finished runs' records for git (config, evaluations, scores, CPU; no checkpoint)",
+    ),
     "record": (
         "scalecomm_ros.recorder",
         "record topics to an MCAP file in the rosbag2 layout (like ros2 bag record)",

@@ -1,0 +1,136 @@
+"""A finished run's record, small enough for git: what the figure, the anchors and the cost
+report read, without the checkpoint.
+
+    python -m policies archive --runs runs/marl20_grid --to results/marl20_grid --episodes 10000
+
+``runs/`` stays on the machine that trained it, and these machines get replaced between
+sessions: twice a whole set of runs at the sources' budget went with one. So each run that has
+done all its iterations is recorded under ``results/`` (same ``ENV/METHOD/seedK`` layout, so
+``scalecomm figure --runs results/...`` and ``scalecomm anchors --runs results/...`` read it as
+they read ``runs/``):
+
+- ``config.yaml`` as trained;
+- ``progress.csv`` cut to its evaluation rows and its last row (a run of 1,500 learning steps
+  logs about 550 KB; its 31 evaluation rows about 12 KB), which is all the figure's curves and
+  final scores use;
+- ``final_eval.json``: the final policy's scores on the run's held-out episodes, with every
+  peer masked too for a method that sends (:func:`policies.figure.message_worth`), and on
+  ``--episodes`` more, computed here from the checkpoint before it is left behind;
+- ``archive.json``: the run's CPU seconds over every session (the thinned ``progress.csv`` no
+  longer sums to them), its learning steps, the code revisions that trained it, and where and
+  when it was archived.
+
+A run still training is left out (without its checkpoint it could not go on), and a run
+already archived at the same iteration is not done again.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+ARCHIVE_FILE = "archive.json"
+"""The record's own facts (see the module docstring); its presence marks a folder archived."""
+
+KEPT_FILES = ("config.yaml", "phase1_losses.csv")
+"""Copied as they are (a Phase I loss curve is one row per SSL epoch: small)."""
+
+
+@dataclass
+class Archived:
+    """What :func:`archive` did with one run folder."""
+
+    run: Path
+    """The run's folder under the source root."""
+    record: Path | None
+    """Its record under the destination root (None when it was not archived)."""
+    why: str
+    """'archived', 'up to date', or why it was left out."""
+
+
+def thin_rows(rows: list[dict]) -> list[dict]:
+    """The rows that hold an evaluation (any ``eval/`` value), and the last row."""
+
+    def evaluated(row: dict) -> bool:
+        return any(k.startswith("eval/") and not math.isnan(v) for k, v in row.items())
+
+    kept = [r for r in rows[:-1] if evaluated(r)]
+    return kept + rows[-1:]
+
+
+def run_folders(root: Path) -> list[Path]:
+    """Every folder under ``root`` that a training wrote (it has a progress.csv and a
+    config.yaml), in path order."""
+    found = (p.parent for p in root.rglob("progress.csv"))
+    return sorted(p for p in found if (p / "config.yaml").is_file())
+
+
+def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
+    """Write ``run``'s record to ``record`` (see the module docstring); returns what happened."""
+    from policies.checkpoint import load_checkpoint
+    from policies.cost import spent
+    from policies.figure import FINAL_EVAL_FILE, checkpoint_score, run_history
+    from policies.learning_curves import read_csv, write_csv
+
+    history = run_history(run / "progress.csv")
+    ckpt_path = run / "checkpoint.pt"
+    if not history.finished:
+        return "still training"
+    if not ckpt_path.is_file():
+        return "no checkpoint.pt (its final policy cannot be scored)"
+    ckpt = load_checkpoint(ckpt_path)
+    iteration = int(ckpt["iteration"])
+    kept = record / ARCHIVE_FILE
+    if kept.is_file() and json.loads(kept.read_text()).get("iteration") == iteration:
+        wanted = json.loads((record / FINAL_EVAL_FILE).read_text())["scores"]
+        if all(f"{n}/read" in wanted for n in episodes):
+            return "up to date"
+
+    # The scores first: they are cached in the run's own final_eval.json, which is copied.
+    checkpoint_score(run)
+    from policies.figure import message_worth
+
+    message_worth(run)
+    for n in episodes:
+        checkpoint_score(run, n)
+
+    record.mkdir(parents=True, exist_ok=True)
+    for name in KEPT_FILES:
+        if (run / name).is_file():
+            shutil.copy2(run / name, record / name)
+    shutil.copy2(run / FINAL_EVAL_FILE, record / FINAL_EVAL_FILE)
+    write_csv(thin_rows(read_csv(run / "progress.csv")), record / "progress.csv")
+    cpu_hours, _, uncounted = spent(run)
+    facts = {
+        "iteration": iteration,
+        "learning_steps": len(history),
+        "cpu_s": round(cpu_hours * 3600.0, 3),
+        "cpu_s_complete": not uncounted,
+        "revisions": ckpt.get("revisions", []),
+        "archived_from": str(run),
+        "archived_at": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    partial = kept.with_name(kept.name + ".partial")
+    partial.write_text(json.dumps(facts, indent=1) + "\n")
+    partial.replace(kept)  # last: a record with archive.json is a whole one
+    return "archived"
+
+
+def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = None
+            ) -> list[Archived]:  # fmt: skip
+    """Record every finished run under ``root`` in ``dest`` (same relative paths)."""
+    root, dest = Path(root), Path(dest)
+    if not root.is_dir():
+        raise ValueError(f"no run directory {root}")
+    if dest.resolve() == root.resolve():
+        raise ValueError("--to must not be the runs' own root")
+    out = []
+    for run in run_folders(root):
+        record = dest / run.relative_to(root)
+        why = archive_run(run, record, list(episodes or []))
+        out.append(Archived(run, record if why in ("archived", "up to date") else None, why))
+    return out
