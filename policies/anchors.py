@@ -19,6 +19,7 @@ source has) are rows too, saying why, so the table shows what is and is not repr
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,11 +193,18 @@ def reproductions(roots, anchors=ANCHORS, episodes: int | None = None) -> list[R
     return out
 
 
+RULE_EVAL_FILE = "rule_eval.json"
+"""Cache of :func:`rule_score` in a run's folder: {"<rule>/<episodes>": score}. The rule plays
+the episodes the run's config names, so the score holds as long as the config does (10,000
+Find-Goal episodes of the rule took minutes each time the table was made)."""
+
+
 def rule_score(run: RunHistory, episodes: int | None = None) -> tuple[str, float] | None:
     """(name, score) of the benchmark's best rule without messages
     (:data:`sim_world.marl.rules.NO_MESSAGE_RULE`) on the run's own held-out episodes (or on
     ``episodes`` of them), in the figure's units: the level a learned row must beat to have
-    learned anything a simple rule does not do. None for an env without such a rule."""
+    learned anything a simple rule does not do. None for an env without such a rule. Cached in
+    the run's ``rule_eval.json``."""
     import yaml
 
     from policies.evaluate import rule_episodes, summarise
@@ -209,10 +217,16 @@ def rule_score(run: RunHistory, episodes: int | None = None) -> tuple[str, float
     rule = NO_MESSAGE_RULE.get(cfg.env)
     if rule is None:
         return None
-    spec = cfg.spec()
-    stats = rule_episodes(rule, spec, episodes or cfg.eval_episodes or 1_000)
     name = rule.__name__.replace("_", "-")
-    return name, summarise(stats, spec.metric)["mean"] * benchmark(cfg.env).scale
+    n = episodes or cfg.eval_episodes or 1_000
+    cache = Path(run.path) / RULE_EVAL_FILE
+    kept = json.loads(cache.read_text()) if cache.is_file() else {}
+    if f"{name}/{n}" not in kept:
+        spec = cfg.spec()
+        stats = rule_episodes(rule, spec, n)
+        kept[f"{name}/{n}"] = summarise(stats, spec.metric)["mean"] * benchmark(cfg.env).scale
+        cache.write_text(json.dumps(kept, indent=1) + "\n")
+    return name, kept[f"{name}/{n}"]
 
 
 def goal_cell(anchor: Anchor, mean: float) -> str:

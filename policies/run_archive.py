@@ -36,8 +36,9 @@ from pathlib import Path
 ARCHIVE_FILE = "archive.json"
 """The record's own facts (see the module docstring); its presence marks a folder archived."""
 
-KEPT_FILES = ("config.yaml", "phase1_losses.csv")
-"""Copied as they are (a Phase I loss curve is one row per SSL epoch: small)."""
+KEPT_FILES = ("config.yaml", "phase1_losses.csv", "rule_eval.json")
+"""Copied as they are (a Phase I loss curve is one row per SSL epoch: small; the rule's cached
+scores, :data:`policies.anchors.RULE_EVAL_FILE`, where `anchors` made them)."""
 
 
 @dataclass

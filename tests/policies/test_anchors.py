@@ -4,6 +4,7 @@ budget, memory), finished seeds only, the goal column, and bad input."""
 from __future__ import annotations
 
 import csv
+import json
 
 import numpy as np
 import yaml
@@ -142,4 +143,13 @@ def test_anchors_on_more_episodes_score_each_seeds_final_policy_and_the_rule_on_
     cached = (run / FINAL_EVAL_FILE).stat().st_mtime_ns
     assert checkpoint_score(run, 60) == direct
     assert (run / FINAL_EVAL_FILE).stat().st_mtime_ns == cached  # not evaluated again
+    # the rule's score is cached in the run's folder too, and read from there
+    from policies.anchors import RULE_EVAL_FILE
+
+    rules = json.loads((run / RULE_EVAL_FILE).read_text())
+    assert rules["all-gas/60"] == gas
+    (run / RULE_EVAL_FILE).write_text(json.dumps({**rules, "all-gas/60": 12.5}))
+    assert _row(table(reproductions([tmp_path], episodes=60)), "IC (independent")[8] == (
+        "all-gas: 12.5"
+    )
     assert anchors_main(["--runs", str(tmp_path), "--episodes", "0"]) == 2
