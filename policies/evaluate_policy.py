@@ -125,6 +125,49 @@ def summarise_kpis(kpis: list[dict]) -> dict[str, tuple[float, float]]:
 # --------------------------------------------------------------------------- the table
 
 
+HELD_OUT_FILE = "held_out_kpis.json"
+"""Cache of a finished run's per-world KPIs on the table's held-out worlds, in its folder:
+{"iteration": its checkpoint's, "kpis": {settings key: [KPIs per world]}}. A table made again
+evaluates nothing already evaluated, and a run's record (:mod:`policies.run_archive`, no
+checkpoint) keeps its row on another machine."""
+
+
+def held_out_kpis(
+    run: Path, config: WarehouseConfig, episodes: int, seed: int, sample: bool, masked: bool
+) -> tuple[list[dict] | None, int, str]:
+    """(per-world KPIs or None, iteration, why None) of the finished run in ``run`` on the
+    held-out worlds ``seed..seed + episodes - 1``: from its cache, else from its checkpoint
+    (then cached). None for a run still training, or a record not evaluated on these worlds."""
+    from policies.run_archive import ARCHIVE_FILE
+
+    key = f"{world_fingerprint(config)}/{episodes}/{seed}/{'sample' if sample else 'greedy'}"
+    key += "/masked" if masked else ""
+    ckpt_path, cache = run / "checkpoint.pt", run / HELD_OUT_FILE
+    if ckpt_path.is_file():
+        policy, state = load_trained(ckpt_path)
+        iteration, planned = int(state["iteration"]), int(state["config"]["iterations"])
+    else:
+        import yaml
+
+        iteration = int(json.loads((run / ARCHIVE_FILE).read_text())["iteration"])
+        planned = int((yaml.safe_load((run / "config.yaml").read_text()) or {})["iterations"])
+        policy = None
+    if iteration < planned:
+        return None, iteration, f"{iteration} of {planned} iterations"
+    kept = json.loads(cache.read_text()) if cache.is_file() else {}
+    if kept.get("iteration") != iteration:
+        kept = {"iteration": iteration, "kpis": {}}
+    if key not in kept["kpis"]:
+        if policy is None:
+            return None, iteration, "a record not evaluated on these held-out worlds"
+        spec = env_spec("warehouse", config)
+        kept["kpis"][key] = run_learned(
+            policy, spec, episodes, seed, greedy=not sample, mask_peers=masked
+        )
+        cache.write_text(json.dumps(kept) + "\n")
+    return kept["kpis"][key], iteration, ""
+
+
 def evaluate_runs(
     runs: Path,
     config: WarehouseConfig,
@@ -134,42 +177,38 @@ def evaluate_runs(
     rows=LEARNED_ROWS,
     progress: bool = True,
 ) -> dict[str, dict]:
-    """row key -> {"seeds": {seed dir: [KPIs]}, "histories": {seed dir: progress rows}}.
-    A tqdm bar counts the runs (each: ``episodes`` held-out episodes)."""
+    """row key -> {"seeds": {seed dir: [KPIs]}, "histories": {seed dir: progress rows}}: every
+    finished run, or run's record, under ``runs`` (:func:`held_out_kpis`). A tqdm bar counts
+    the runs (each: ``episodes`` held-out episodes)."""
     from tqdm import tqdm
 
+    from policies.run_archive import ARCHIVE_FILE
+
+    def is_run(folder: Path) -> bool:
+        return (folder / "checkpoint.pt").is_file() or (folder / ARCHIVE_FILE).is_file()
+
     found = {
-        key: sorted((runs / EVAL_ONLY.get(key, key)).glob("seed*/checkpoint.pt")) for key, _ in rows
+        key: sorted(d for d in (runs / EVAL_ONLY.get(key, key)).glob("seed*") if is_run(d))
+        for key, _ in rows
     }
     bar = tqdm(total=sum(map(len, found.values())), desc="eval runs", unit="run",
                disable=not progress)  # fmt: skip
     results = {}
     for key, _ in rows:
-        seeds = found[key]
-        if not seeds:
-            continue
         entry = {"seeds": {}, "histories": {}, "iterations": {}}
-        for ckpt in seeds:
-            bar.set_postfix_str(f"{key}/{ckpt.parent.name}")
-            policy, state = load_trained(ckpt)
-            if state["iteration"] < state["config"]["iterations"]:
-                # Still training (or stopped early): a table row is of finished runs only.
-                print(
-                    f"{ckpt.parent}: skipped, {state['iteration']} of "
-                    f"{state['config']['iterations']} iterations",
-                    file=sys.stderr,
-                )
-                bar.update(1)
-                continue
-            spec = env_spec("warehouse", config)
-            entry["seeds"][ckpt.parent.name] = run_learned(
-                policy, spec, episodes, seed, greedy=not sample, mask_peers=key == "masked"
+        for run in found[key]:
+            bar.set_postfix_str(f"{key}/{run.name}")
+            kpis, iteration, why = held_out_kpis(
+                run, config, episodes, seed, sample, masked=key == "masked"
             )
             bar.update(1)
-            entry["iterations"][ckpt.parent.name] = state["iteration"]
-            progress = ckpt.parent / "progress.csv"
-            if progress.is_file():
-                entry["histories"][ckpt.parent.name] = read_csv(progress)
+            if kpis is None:  # a table row is of finished runs only
+                print(f"{run}: skipped, {why}", file=sys.stderr)
+                continue
+            entry["seeds"][run.name] = kpis
+            entry["iterations"][run.name] = iteration
+            if (run / "progress.csv").is_file():
+                entry["histories"][run.name] = read_csv(run / "progress.csv")
         if entry["seeds"]:
             results[key] = entry
     bar.close()

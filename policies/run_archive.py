@@ -13,9 +13,14 @@ they read ``runs/``):
 - ``progress.csv`` cut to its evaluation rows and its last row (a run of 1,500 learning steps
   logs about 550 KB; its 31 evaluation rows about 12 KB), which is all the figure's curves and
   final scores use;
-- ``final_eval.json``: the final policy's scores on the run's held-out episodes, with every
-  peer masked too for a method that sends (:func:`policies.figure.message_worth`), and on
-  ``--episodes`` more, computed here from the checkpoint before it is left behind;
+- a grid benchmark's ``final_eval.json``: the final policy's scores on the run's held-out
+  episodes, with every peer masked too for a method that sends
+  (:func:`policies.figure.message_worth`), and on ``--episodes`` more, computed here from the
+  checkpoint before it is left behind;
+- a warehouse run's ``held_out_kpis.json``: its KPIs on every held-out world its throughput
+  table played (:func:`policies.evaluate_policy.held_out_kpis`; a run no table has evaluated
+  yet is left out), so ``scalecomm eval --runs results/...`` makes the table again;
+- the root's own small files (``table.*``, ``reference_kpis.json``, ``timing.csv``);
 - ``archive.json``: the run's CPU seconds over every session (the thinned ``progress.csv`` no
   longer sums to them), its learning steps, the code revisions that trained it, and where and
   when it was archived.
@@ -70,13 +75,45 @@ def run_folders(root: Path) -> list[Path]:
     return sorted(p for p in found if (p / "config.yaml").is_file())
 
 
+ROOT_FILES = (".json", ".md", ".csv", ".png")
+"""Files at a root's top level copied too (a table's ``table.*``, ``reference_kpis.json``, the
+grid's ``timing.csv``), when no larger than :data:`ROOT_FILE_BYTES`."""
+ROOT_FILE_BYTES = 512 * 1024
+
+
+def _scores(run: Path, config: dict, episodes: list[int]) -> str:
+    """Cache the final policy's scores in the run's folder before its checkpoint is left
+    behind; '' when done, else why the run cannot be recorded."""
+    from sim_world.marl import BENCHMARKS
+
+    if config.get("env") in BENCHMARKS:  # a grid benchmark: the figure's and anchors' scores
+        from policies.figure import checkpoint_score, message_worth
+
+        checkpoint_score(run)
+        message_worth(run)
+        for n in episodes:
+            checkpoint_score(run, n)
+        return ""
+    from policies.evaluate_policy import HELD_OUT_FILE
+
+    if not (run / HELD_OUT_FILE).is_file():  # the warehouse: what its table evaluated
+        return "no held-out evaluation yet (make its table first: bench/ppo_table.py)"
+    return ""
+
+
 def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
     """Write ``run``'s record to ``record`` (see the module docstring); returns what happened."""
+    import yaml
+
     from policies.checkpoint import load_checkpoint
     from policies.cost import spent
-    from policies.figure import FINAL_EVAL_FILE, checkpoint_score, run_history
+    from policies.evaluate_policy import HELD_OUT_FILE
+    from policies.figure import FINAL_EVAL_FILE, run_history
     from policies.learning_curves import read_csv, write_csv
 
+    config = yaml.safe_load((run / "config.yaml").read_text()) or {}
+    if "iterations" not in config:
+        return "not a training run (its config.yaml has no iterations)"
     history = run_history(run / "progress.csv")
     ckpt_path = run / "checkpoint.pt"
     if not history.finished:
@@ -85,25 +122,23 @@ def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
         return "no checkpoint.pt (its final policy cannot be scored)"
     ckpt = load_checkpoint(ckpt_path)
     iteration = int(ckpt["iteration"])
+    scored = [name for name in (FINAL_EVAL_FILE, HELD_OUT_FILE) if (run / name).is_file()]
     kept = record / ARCHIVE_FILE
     if kept.is_file() and json.loads(kept.read_text()).get("iteration") == iteration:
-        wanted = json.loads((record / FINAL_EVAL_FILE).read_text())["scores"]
-        if all(f"{n}/read" in wanted for n in episodes):
+        same = all((record / n).read_bytes() == (run / n).read_bytes() for n in scored
+                   if (record / n).is_file())  # fmt: skip
+        asked = json.loads((run / FINAL_EVAL_FILE).read_text())["scores"] if (
+            FINAL_EVAL_FILE in scored) else {}  # fmt: skip
+        if same and all(f"{n}/read" in asked for n in episodes):
             return "up to date"
 
-    # The scores first: they are cached in the run's own final_eval.json, which is copied.
-    checkpoint_score(run)
-    from policies.figure import message_worth
-
-    message_worth(run)
-    for n in episodes:
-        checkpoint_score(run, n)
-
+    why = _scores(run, config, episodes)
+    if why:
+        return why
     record.mkdir(parents=True, exist_ok=True)
-    for name in KEPT_FILES:
+    for name in (*KEPT_FILES, FINAL_EVAL_FILE, HELD_OUT_FILE):
         if (run / name).is_file():
             shutil.copy2(run / name, record / name)
-    shutil.copy2(run / FINAL_EVAL_FILE, record / FINAL_EVAL_FILE)
     write_csv(thin_rows(read_csv(run / "progress.csv")), record / "progress.csv")
     cpu_hours, _, uncounted = spent(run)
     facts = {
@@ -130,6 +165,10 @@ def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = Non
     if dest.resolve() == root.resolve():
         raise ValueError("--to must not be the runs' own root")
     out = []
+    for path in sorted(root.iterdir()):
+        if path.suffix in ROOT_FILES and path.is_file() and path.stat().st_size <= ROOT_FILE_BYTES:
+            dest.mkdir(parents=True, exist_ok=True)
+            shutil.copy2(path, dest / path.name)
     for run in run_folders(root):
         record = dest / run.relative_to(root)
         why = archive_run(run, record, list(episodes or []))

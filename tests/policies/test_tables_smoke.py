@@ -72,6 +72,30 @@ def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys)
     assert "eval runs" in capsys.readouterr().err  # the evaluation shows its progress
     assert "scratch" not in learned and list(learned["scalecomm"]["seeds"]) == ["seed0"]
 
+    # Each finished run keeps its held-out KPIs in its folder, so its record (no checkpoint)
+    # gives the same row on a machine that never trained it; other worlds it was not played on
+    # are skipped, not made up.
+    from policies.evaluate_policy import HELD_OUT_FILE
+    from policies.run_archive import archive
+
+    assert (runs / "dial" / "seed0" / HELD_OUT_FILE).is_file()
+    records = tmp_path / "results"
+    why = {str(a.run.relative_to(runs)): a.why for a in archive(runs, records)}
+    assert why["dial/seed0"] == why["scalecomm/seed0"] == "archived"
+    assert not (records / "scratch").exists()  # the checkpoint still training
+    assert (records / "table.md").read_text() == text
+    assert not list(records.rglob("checkpoint.pt"))
+    asked = [("dial", ""), ("scalecomm", ""), ("masked", "")]
+    again = evaluate_runs(records, world, 1, 10000, rows=asked)
+    assert again["scalecomm"]["seeds"] == learned["scalecomm"]["seeds"]
+    assert set(again) == {"scalecomm"}  # the table played dial and masked on its own worlds
+    assert capsys.readouterr().err.count("a record not evaluated on these held-out worlds") == 2
+    from_runs = evaluate_runs(runs, world, 1, 10000, rows=asked)  # the checkpoints: played
+    assert set(from_runs) == {"dial", "scalecomm", "masked"}
+    why = {str(a.run.relative_to(runs)): a.why for a in archive(runs, records)}
+    assert why["dial/seed0"] == "archived" and why["cacl/seed0"] == "up to date"  # new worlds
+    assert evaluate_runs(records, world, 1, 10000, rows=asked)["dial"] == from_runs["dial"]
+
 
 @pytest.mark.parametrize(
     "argv, message",
