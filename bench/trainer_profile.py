@@ -45,7 +45,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as out:
         argv = ["--env", args.env, "--method", args.method, "--out", out, "--no-progress",
                 "--iterations", str(args.iterations), "--set", "eval_episodes=0",
-                "--set", "tensorboard=false"] + (["--recurrent"] if args.recurrent else [])  # fmt: skip
+                "--set", "tensorboard=false"]  # fmt: skip
+        argv += ["--recurrent"] if args.recurrent else []
         profile = cProfile.Profile()
         profile.enable()
         code = train_main(argv)
