@@ -134,12 +134,18 @@ def _one_batch(policy, spec, n, seed, greedy, mask_peers) -> list[dict[str, floa
     generator = torch.Generator().manual_seed(seed)
     finished: dict[int, dict[str, float]] = {}
     running = np.ones(E, dtype=bool)
+    skip_finished = spec.kind == "grid" and _steps_draw_nothing(env)
     while len(finished) < E:
         heard = readable(policy, msg_valid, present & (not mask_peers))
-        logits, sent, new_state = policy.step(
-            torch.from_numpy(obs), prev_sent, torch.from_numpy(heard), state,
-            torch.from_numpy(start),
-        )  # fmt: skip
+        if skip_finished and running.mean() <= RUNNING_SHARE:
+            logits, sent, new_state = _step_running(
+                policy, running, obs, prev_sent, heard, state, start
+            )
+        else:
+            logits, sent, new_state = policy.step(
+                torch.from_numpy(obs), prev_sent, torch.from_numpy(heard), state,
+                torch.from_numpy(start),
+            )  # fmt: skip
         if greedy:
             actions = torch.argmax(logits, dim=-1).numpy()
         else:
@@ -154,6 +160,41 @@ def _one_batch(policy, spec, n, seed, greedy, mask_peers) -> list[dict[str, floa
         msg_valid = present & ~res.done[:, None] & (not mask_peers)
         start, acting, present = res.agent_done, res.acting, res.present
     return [finished[e] for e in range(E)]
+
+
+RUNNING_SHARE = 0.75
+"""A batch steps its running copies alone once no more than this share of them runs: above it,
+gathering their rows cost more than the forward of the finished ones saved (a Find-Goal batch
+with 5 % done: 1.13x the CPU, bench/eval_speed.py)."""
+
+
+def _steps_draw_nothing(env) -> bool:
+    """Whether the grid core's steps draw no random numbers (it keeps the base ``draw_step``):
+    then a copy's episode depends on nothing the other copies do. Where steps draw (a
+    Predator-Prey prey's moves, Traffic-Junction arrivals), every copy's draws come from one
+    stream after the resets of copies already done, so what those do, and when they reset
+    again, moves the draws of the copies still running."""
+    from sim_world.marl.core import BatchedGridEnv
+
+    return isinstance(env, BatchedGridEnv) and type(env).draw_step is BatchedGridEnv.draw_step
+
+
+def _step_running(policy, running, obs, prev_sent, heard, state, start):
+    """``policy.step`` on the copies still in their first episode only, where copies are
+    independent (:func:`_steps_draw_nothing`): a Find-Goal batch runs until its slowest copy's
+    512th step, most of its copies long done. The others get zero logits (sampling still
+    draws for every row, so the running copies' draws are those of a full step) and keep
+    their messages and state; what they do next is never counted."""
+    rows = torch.from_numpy(np.flatnonzero(running))
+    logits, sent, new_state = policy.step(
+        torch.from_numpy(obs[running]), prev_sent[rows], torch.from_numpy(heard[running]),
+        state[rows], torch.from_numpy(start[running]),
+    )  # fmt: skip
+    full = logits.new_zeros((len(running), *logits.shape[1:]))
+    full[rows] = logits
+    sent_all, state_all = prev_sent.clone(), state.clone()
+    sent_all[rows], state_all[rows] = sent, new_state
+    return full, sent_all, state_all
 
 
 def summarise(stats: list[dict[str, float]], key: str) -> dict[str, float]:

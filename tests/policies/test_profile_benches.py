@@ -19,3 +19,10 @@ def test_trainer_profile_lists_the_backward_of_a_recurrent_update(capsys):
     assert bench_module("trainer_profile").main([*argv, "--top", "400"]) == 0
     out = capsys.readouterr().out
     assert "run_backward" in out and "Ordered by: internal time" in out
+
+
+def test_eval_speed_pairs_the_two_loops_on_the_same_episodes(capsys):
+    argv = ["--env", "find-goal", "--train", "1", "--episodes", "8", "--pairs", "1"]
+    assert bench_module("eval_speed").main(argv) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert line.startswith("find-goal, 8 episodes") and "ratio" in line
