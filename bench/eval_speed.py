@@ -7,9 +7,9 @@ copy (the former loop), paired in one process.
 With ``--ckpt`` the run's final policy; else ``--train`` learning steps of a fresh GRU run
 (an untrained Find-Goal policy times out in every copy, at 512 steps, so there is nothing to
 skip). Plays ``--episodes`` held-out episodes (greedy or sampled as the run evaluates)
-``--pairs`` times each way, alternating, and prints both CPU times, their ratio and the mean episode length (the skipped share grows with
-the spread between a batch's shortest and longest episodes). Both ways give the same statistics
-(tests/policies/test_evaluate.py).
+``--pairs`` times each way, alternating, and prints both CPU times, their ratio and the mean
+episode length (the skipped share grows with the spread between a batch's shortest and longest
+episodes). Both ways give the same statistics (tests/policies/test_evaluate.py).
 """
 
 from __future__ import annotations
