@@ -22,8 +22,8 @@ they read ``runs/``):
   yet is left out), so ``scalecomm eval --runs results/...`` makes the table again;
 - the root's own small files (``table.*``, ``reference_kpis.json``, ``timing.csv``);
 - ``archive.json``: the run's CPU seconds over every session (the thinned ``progress.csv`` no
-  longer sums to them), its learning steps, the code revisions that trained it, and where and
-  when it was archived.
+  longer sums to them), its learning steps, the code revisions that trained it, the hash of
+  the Phase I weights it started from, and where and when it was archived.
 
 A run still training is left out (without its checkpoint it could not go on), and a run
 already archived at the same iteration is not done again.
@@ -101,6 +101,32 @@ def _scores(run: Path, config: dict, episodes: list[int]) -> str:
     return ""
 
 
+def weights_sha256(path: str) -> str:
+    """A hash of the tensors of the Phase I checkpoint a run started from ('' for none, or one
+    no longer there): a table's later seeds, trained on another machine from a Phase I trained
+    again, can be checked to start from the same encoder as the recorded ones. The tensors
+    alone: two trainings of the same Phase I give identical tensors in files that differ (the
+    file records where it was written)."""
+    import hashlib
+
+    import torch
+
+    if not path or not Path(path).is_file():
+        return ""
+    digest = hashlib.sha256()
+
+    def walk(value, key: str) -> None:
+        if isinstance(value, dict):
+            for k in sorted(value, key=str):
+                walk(value[k], f"{key}/{k}")
+        elif torch.is_tensor(value):
+            digest.update(key.encode())
+            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
+
+    walk(torch.load(path, map_location="cpu", weights_only=False), "")
+    return digest.hexdigest()
+
+
 def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
     """Write ``run``'s record to ``record`` (see the module docstring); returns what happened."""
     import yaml
@@ -147,6 +173,7 @@ def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
         "cpu_s": round(cpu_hours * 3600.0, 3),
         "cpu_s_complete": not uncounted,
         "revisions": ckpt.get("revisions", []),
+        "init_weights_sha256": weights_sha256(config.get("init_ckpt") or ""),
         "archived_from": str(run),
         "archived_at": time.strftime("%Y-%m-%d %H:%M:%S"),
     }

@@ -107,3 +107,18 @@ def test_bad_input_is_one_line_and_writes_nothing(trained, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 4 and all(line.startswith("error:") for line in err)
     assert not dest.exists()
+
+
+def test_the_phase_i_hash_is_of_the_weights_not_the_file(tmp_path):
+    import torch
+
+    from policies.run_archive import weights_sha256
+
+    weights = {"encoder": {"w": torch.arange(6.0).reshape(2, 3)}, "iteration": 3}
+    torch.save({**weights, "out": "/tmp/a"}, tmp_path / "a.pt")
+    torch.save({**weights, "out": "/tmp/b"}, tmp_path / "b.pt")  # the same weights elsewhere
+    assert weights_sha256(str(tmp_path / "a.pt")) == weights_sha256(str(tmp_path / "b.pt"))
+    weights["encoder"]["w"][0, 0] = 1.0
+    torch.save(weights, tmp_path / "c.pt")
+    assert weights_sha256(str(tmp_path / "c.pt")) != weights_sha256(str(tmp_path / "a.pt"))
+    assert weights_sha256(str(tmp_path / "missing.pt")) == weights_sha256("") == ""

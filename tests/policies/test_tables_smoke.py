@@ -85,6 +85,13 @@ def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys)
     assert not (records / "scratch").exists()  # the checkpoint still training
     assert (records / "table.md").read_text() == text
     assert not list(records.rglob("checkpoint.pt"))
+    from policies.run_archive import weights_sha256
+
+    phase1 = runs / "ssl" / "scalecomm" / "checkpoint.pt"
+    facts = json.loads((records / "dial" / "seed0" / "archive.json").read_text())
+    assert facts["init_weights_sha256"] == weights_sha256(str(phase1)) != ""
+    assert json.loads((records / "cacl" / "seed0" / "archive.json").read_text())[
+        "init_weights_sha256"] == ""  # fmt: skip
     asked = [("dial", ""), ("scalecomm", ""), ("masked", "")]
     again = evaluate_runs(records, world, 1, 10000, rows=asked)
     assert again["scalecomm"]["seeds"] == learned["scalecomm"]["seeds"]
