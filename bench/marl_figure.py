@@ -15,7 +15,11 @@ ended) resumes from its checkpoint, and says so when other code trained its firs
 matrix resumes across sessions where it stopped; a failed run is retried once, then reported
 without stopping the others. Seeds are the outer loop, so a matrix cut short still has every
 method at the same number of seeds. Wall and CPU time per run go to ``runs/marl/timing.csv``;
-each call prints the CPU hours the figure has cost so far. Bad arguments (an unknown env or
+each call prints the CPU hours the figure has cost so far. With ``--records results/NAME``
+every finished run is also recorded there (:mod:`policies.run_archive`, in git: the machines
+are replaced between sessions and ``runs/`` goes with them), runs recorded there with the same
+budget and ``--set``s are not trained again, and the figure is drawn from the records. Bad
+arguments (an unknown env or
 method, a budget below 1): one ``error:`` line, exit 2, nothing started. ``--plan`` trains
 nothing: it measures each (benchmark, method) for a few learning steps and prints what the runs
 still to train will cost in CPU hours, and in hours on this machine's cores
@@ -49,15 +53,26 @@ from sim_world.arguments import count  # noqa: E402
 
 def grid_tasks(
     runs: Path, envs, methods, seeds, iterations=None, sets=(), threads: int = 1,
-    memory: str = "none",
+    memory: str = "none", records: Path | None = None,
 ) -> list[Task]:  # fmt: skip
     """The runs still to train, seeds outermost. A run is finished when the grid recorded its
-    result; one with only a checkpoint was cut short (a session ended) and resumes from it."""
+    result, or when ``records`` holds its record made with the same budget and ``--set``s
+    (:func:`policies.run_archive.recorded`: trained on another machine); one with only a
+    checkpoint was cut short (a session ended) and resumes from it."""
+    import yaml
+
+    from policies.benchmarks import ITERATIONS
+    from policies.run_archive import recorded
+
     tasks = []
     suffix = "" if memory == "none" else f"-{memory}"
+    overrides = [(k, yaml.safe_load(v)) for k, _, v in (o.partition("=") for o in sets)]
     for env, method, seed in matrix(envs, methods, seeds):
         out = run_dir(runs, env, method + suffix, seed)
         if (out / RESULT_FILE).is_file():
+            continue
+        settings = [("iterations", iterations or ITERATIONS[env]), *overrides]
+        if records is not None and recorded(run_dir(records, env, method + suffix, seed), settings):
             continue
         argv = ["train", "--env", env, "--method", method, "--seed", str(seed), "--out", str(out)]
         argv += ["--no-progress", "--set", f"threads={threads}"]
@@ -107,13 +122,28 @@ def main(argv=None) -> int:
         help="train nothing: measure each config for a few learning steps and print what the "
         "runs still to train will cost, in CPU hours (policies.cost)",
     )  # fmt: skip
+    parser.add_argument(
+        "--records", metavar="DIR",
+        help="records of finished runs (results/NAME, in git): runs recorded there with the "
+        "same settings are not trained again, every run finished here is recorded there "
+        "(scalecomm archive), and the figure is drawn from them",
+    )  # fmt: skip
+    parser.add_argument(
+        "--record-episodes", type=count(), default=10_000, metavar="N",
+        help="with --records: also score each final policy on N held-out episodes (default "
+        "10,000, what `scalecomm anchors --episodes` reads)",
+    )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
     runs, threads = Path(args.runs), args.threads_per_run or 1
+    records = Path(args.records) if args.records else None
+    if records is not None and records.resolve() == runs.resolve():
+        parser.error("--records must not be the runs' own root")
     memory = args.recurrent
     tasks = grid_tasks(
-        runs, args.envs, args.methods, args.seeds, args.iterations, args.set, threads, memory
-    )
+        runs, args.envs, args.methods, args.seeds, args.iterations, args.set, threads, memory,
+        records,
+    )  # fmt: skip
     if args.plan:
         print(plan_table(plan(tasks, progress=not args.no_progress), os.cpu_count() or 1))
         return 0
@@ -131,7 +161,13 @@ def main(argv=None) -> int:
     failures = report(outcomes)
     for line in failures:
         print(line, file=sys.stderr)
-    figure = ["--runs", str(runs), "--out", args.out, "--table", args.table, "--envs", *args.envs]
+    if records is not None and runs.is_dir():
+        from policies.run_archive import archive
+
+        for item in archive(runs, records, [args.record_episodes]):
+            print(f"{item.run}: {item.why}" + (f" -> {item.record}" if item.record else ""))
+    drawn = records if records is not None else runs
+    figure = ["--runs", str(drawn), "--out", args.out, "--table", args.table, "--envs", *args.envs]
     if memory != "none":
         figure += ["--methods", *(f"{m}-{memory}" for m in args.methods)]
     else:

@@ -146,6 +146,9 @@ def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
         return "still training"
     if not ckpt_path.is_file():
         return "no checkpoint.pt (its final policy cannot be scored)"
+    same_place = record / "config.yaml"
+    if same_place.is_file() and same_place.read_text() != (run / "config.yaml").read_text():
+        return f"left out: {record} records a run of another config"
     ckpt = load_checkpoint(ckpt_path)
     iteration = int(ckpt["iteration"])
     scored = [name for name in (FINAL_EVAL_FILE, HELD_OUT_FILE) if (run / name).is_file()]
@@ -181,6 +184,21 @@ def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
     partial.write_text(json.dumps(facts, indent=1) + "\n")
     partial.replace(kept)  # last: a record with archive.json is a whole one
     return "archived"
+
+
+def recorded(record: Path, settings) -> bool:
+    """Whether ``record`` is a finished run's record whose config has every (dotted key,
+    value) of ``settings`` (:func:`policies.anchors.matches`): a grid that resumes on another
+    machine skips the runs it already recorded, and trains those recorded with other
+    settings."""
+    import yaml
+
+    from policies.anchors import matches
+
+    if not (record / ARCHIVE_FILE).is_file():
+        return False
+    config = yaml.safe_load((record / "config.yaml").read_text()) or {}
+    return matches(config, settings)
 
 
 def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = None

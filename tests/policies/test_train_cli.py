@@ -234,6 +234,40 @@ def test_figure_runner_trains_the_matrix_as_one_grid_and_resumes(tmp_path):
     assert len(list(csv.DictReader(open(tmp_path / "timing.csv")))) == 2
 
 
+def test_the_figure_runner_records_finished_runs_and_another_machine_skips_them(tmp_path, capsys):
+    """--records: every run finished is recorded (scalecomm archive, with the final policy on
+    --record-episodes); a fresh runs root (another machine) with the same records trains
+    nothing and draws the figure from them; a record made with other settings is trained
+    again."""
+    figure = _figure_module()
+    sets = [x for s in (a for a in TINY if "=" in a) for x in ("--set", s)]
+    records = tmp_path / "results"
+
+    def call(runs, *extra):
+        argv = ["--runs", str(runs), "--records", str(records), "--envs", "tj-easy"]
+        argv += ["--methods", "none", "--seeds", "0", "--iterations", "2", "--no-progress"]
+        argv += ["--out", str(tmp_path / "fig.png"), "--table", str(tmp_path / "table.md")]
+        argv += ["--backend", "serial", "--recurrent", "none", "--record-episodes", "5"]
+        return figure.main([*argv, *sets, *extra])
+
+    assert call(tmp_path / "machine_a") == 0
+    record = records / "tj-easy" / "none" / "seed0"
+    assert (record / "archive.json").is_file() and not (record / "checkpoint.pt").exists()
+    assert "5/read" in (record / "final_eval.json").read_text()
+    capsys.readouterr()
+    assert call(tmp_path / "machine_b") == 0
+    out = capsys.readouterr().out
+    assert not (tmp_path / "machine_b" / "tj-easy").exists()  # nothing trained again
+    assert "figure: 0 runs trained" in out and "| 1 |" in (tmp_path / "table.md").read_text()
+    kept = (record / "config.yaml").read_text()
+    assert call(tmp_path / "machine_b", "--set", "gamma=0.9") == 0  # other settings: trained
+    assert (tmp_path / "machine_b" / "tj-easy" / "none" / "seed0" / "checkpoint.pt").is_file()
+    assert "records a run of another config" in capsys.readouterr().out
+    assert (record / "config.yaml").read_text() == kept  # the record is not overwritten
+    assert figure.main(["--runs", str(records), "--records", str(records)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
+
+
 def test_a_figure_run_cut_short_resumes_to_its_budget_and_says_when_other_code_began_it(
     tmp_path, capsys
 ):
