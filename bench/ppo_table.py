@@ -21,8 +21,16 @@ the reference rows and the paired comparisons (``table.md``, ``table.json``, ``t
 Its "last-quarter gain" column says whether each row had converged: the relative gain of a line
 through the last quarter of each run's held-out deliveries (when the runs evaluated as they
 trained, ``--set eval_every=4 --set eval_episodes=20``; else their training episodes'), mean
-over seeds, "not flat" when a seed gained 1 % or more. ``--plan`` trains nothing: it measures
-each row for a few learning steps and prints what the runs still to train will cost in CPU hours
+over seeds, "not flat" when a seed gained 1 % or more.
+
+With ``--records results/NAME`` (in git: the machines are replaced between sessions and
+``runs/`` goes with them) every run finished is recorded there after its held-out evaluation
+(:mod:`policies.run_archive`), runs recorded there with the same ``--iterations`` and
+``--set``s are neither trained again nor priced, Phase I is trained only for rows that still
+train, and the table is made from the records too (``<records>/table``).
+
+``--plan`` trains nothing: it measures each row for a few learning steps and prints what the
+runs still to train will cost in CPU hours
 (:mod:`policies.cost`).
 """
 
@@ -74,10 +82,24 @@ def world_flags(args) -> list[str]:
     return flags + (["--layout", args.layout] if args.layout else [])
 
 
+def recorded_elsewhere(row: str, seed: int, args) -> bool:
+    """Whether ``--records`` holds this run's record, made with the same --iterations and
+    --sets (trained on another machine, whose runs/ went with it)."""
+    if not args.records:
+        return False
+    import yaml
+
+    from policies.run_archive import recorded
+
+    settings = [("iterations", args.iterations)]
+    settings += [(k, yaml.safe_load(v)) for k, _, v in (o.partition("=") for o in args.set)]
+    return recorded(Path(args.records) / row / f"seed{seed}", settings)
+
+
 def run_command(row: str, seed: int, args) -> list[str] | None:
     run = Path(args.runs) / row / f"seed{seed}"
     have = done_iterations(run)
-    if have >= args.iterations:
+    if have >= args.iterations or (have == 0 and recorded_elsewhere(row, seed, args)):
         return None
     cmd = ["train", "--out", str(run)]
     cmd += ["--iterations", str(args.iterations), "--no-progress"]
@@ -101,17 +123,17 @@ def ssl_dir(args) -> Path:
     return Path(args.ssl_dir) if args.ssl_dir else Path(args.runs) / "ssl"
 
 
-def ensure_ssl(args) -> None:
-    """Train the Phase I checkpoints the asked rows need and do not have (one grid, on the same
+def ensure_ssl(args, rows) -> None:
+    """Train the Phase I checkpoints ``rows`` need and do not have (one grid, on the same
     world), or say which are missing."""
-    methods = sorted({phase1_of(row) for row in args.rows} - {""})
+    methods = sorted({phase1_of(row) for row in rows} - {""})
     missing = []
     for method in methods:
         ckpt = ssl_dir(args) / method / "checkpoint.pt"
         if ckpt.is_file():
             continue
         if not args.train_ssl:
-            needing = sorted(r for r in args.rows if phase1_of(r) == method)
+            needing = sorted(r for r in rows if phase1_of(r) == method)
             print(
                 f"error: {ckpt} missing (rows {needing} need it): run scalecomm ssl --method "
                 f"{method} --out {ckpt.parent}, or pass --train-ssl",
@@ -162,7 +184,8 @@ def print_plan(args) -> int:
     for seed in args.seeds:
         for row in args.rows:
             run = Path(args.runs) / row / f"seed{seed}"
-            if done_iterations(run) >= args.iterations:
+            have = done_iterations(run)
+            if have >= args.iterations or (have == 0 and recorded_elsewhere(row, seed, args)):
                 continue
             # The run's own flags, Phase I left out: the table trains each objective's encoder
             # once for all its rows, so a run's set-up is not where that cost falls.
@@ -209,6 +232,13 @@ def main(argv=None) -> int:
         help="train nothing: measure each row for a few learning steps and print what the runs "
         "still to train will cost, in CPU hours (policies.cost)",
     )  # fmt: skip
+    parser.add_argument(
+        "--records", metavar="DIR",
+        help="records of finished runs (results/NAME, in git): runs recorded there with the "
+        "same --iterations and --sets are not trained again, every run finished here is "
+        "recorded there after its held-out evaluation, and the table is made from them too "
+        "(<records>/table)",
+    )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
     if "masked" in args.rows and "scalecomm" not in args.rows:
@@ -216,19 +246,31 @@ def main(argv=None) -> int:
     args.rows = [r for r in args.rows if r in ROWS]
     if args.plan:
         return print_plan(args)
-    ensure_ssl(args)
+    if args.records and Path(args.records).resolve() == Path(args.runs).resolve():
+        parser.error("--records must not be the runs' own root")
     # seed-major order: every row gets its first seed before any row gets its second
-    commands = [
-        c for seed in args.seeds for row in args.rows if (c := run_command(row, seed, args))
-    ]
-    for line in run_commands(commands, args, "ppo runs"):
+    planned = [(row, c) for seed in args.seeds for row in args.rows
+               if (c := run_command(row, seed, args))]  # fmt: skip
+    ensure_ssl(args, [row for row, c in planned if "--resume" not in c])  # new runs only
+    for line in run_commands([c for _, c in planned], args, "ppo runs"):
         print(line, file=sys.stderr)
     if args.no_eval:
         return 0
     from policies.cli import eval_main
 
-    evaluate = ["--runs", args.runs, "--episodes", str(args.episodes), "--steps", str(args.steps)]
-    return eval_main([*evaluate, "--out", str(Path(args.runs) / "table"), *world_flags(args)])
+    evaluate = ["--episodes", str(args.episodes), "--steps", str(args.steps), *world_flags(args)]
+    code = 0
+    if Path(args.runs).is_dir():  # the runs trained here: their held-out KPIs, cached
+        code = eval_main(["--runs", args.runs, *evaluate, "--out", str(Path(args.runs) / "table")])
+    if not args.records or code:
+        return code
+    from policies.run_archive import archive
+
+    for item in archive(args.runs, args.records):
+        print(f"{item.run}: {item.why}" + (f" -> {item.record}" if item.record else ""))
+    return eval_main(
+        ["--runs", args.records, *evaluate, "--out", str(Path(args.records) / "table")]
+    )
 
 
 if __name__ == "__main__":

@@ -132,3 +132,26 @@ def test_ppo_table_plan_prices_the_rows_left_and_trains_nothing(tmp_path, capsys
     assert "CPU hours, 4 runs" in out
     assert "Phase I checkpoints still to train (not priced above): scalecomm" in out
     assert not runs.exists()
+
+
+def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys):
+    """--records: a table's finished runs are recorded after their held-out evaluation; on a
+    fresh runs root (another machine) the recorded seeds are not trained again, only the new
+    ones, and the records' table has them all."""
+    records = tmp_path / "results"
+
+    def call(runs, seeds):
+        argv = ["--scenario", "decentralised", "--runs", str(runs), "--records", str(records),
+                "--rows", "none", "--seeds", *seeds, "--iterations", "1", "--episodes", "2",
+                "--steps", "16", "--backend", "serial"]  # fmt: skip
+        return _bench("ppo_table").main([*argv, *(f for i in TINY_PPO for f in ("--set", i))])
+
+    assert call(tmp_path / "machine_a", ["0"]) == 0
+    assert (records / "none" / "seed0" / "held_out_kpis.json").is_file()
+    assert call(tmp_path / "machine_b", ["0", "1"]) == 0
+    assert not (tmp_path / "machine_b" / "none" / "seed0").exists()  # recorded: not trained
+    assert (records / "none" / "seed1" / "archive.json").is_file()
+    table = json.loads((records / "table.json").read_text())
+    assert sorted(table["iterations"]["none"]) == ["seed0", "seed1"]
+    assert _bench("ppo_table").main(["--runs", str(records), "--records", str(records)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
