@@ -99,8 +99,10 @@ TABLE_ROWS = none scalecomm dial aecomm cacl none-gru scalecomm-gru dial-gru aec
 # Held-out deliveries every 4 iterations as each run trains: the curves the convergence
 # column ("last-quarter gain") is computed from.
 TABLE_EVAL = --set eval_every=4 --set eval_episodes=20
-TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
-TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
+# Each finished run is recorded in results/ (in git: runs/ stays on the machine that trained it),
+# and a run recorded there is not trained again, on this machine or the next.
+TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --records results/tables_small --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
+TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --records results/tables_medium --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
 bench-tables: setup
 	$(PY) bench/ppo_table.py $(TABLES_SMALL) --backend ray --train-ssl
 	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --backend ray --train-ssl
@@ -117,12 +119,12 @@ bench-shared-queue: setup
 # The paper's benchmark figure at the sources' budgets: Traffic-Junction, Predator-Prey, Find-Goal
 # x 6 communication methods x 5 seeds, recurrent, 6.1 M env steps a run (`make plan-marl` prices
 # what is left: about 80 CPU hours from nothing, days on 2 cores, a run's time on a Ray cluster
-# with --ray-address; resumes where it stopped).
+# with --ray-address; resumes where it stopped, and skips what results/figure records).
 bench-marl: setup
-	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --out docs/marl_benchmarks.png --table runs/figure/table.md
+	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --out docs/marl_benchmarks.png --table results/figure/table.md
 
 plan-marl: setup
-	$(PY) bench/marl_figure.py --runs runs/figure --plan
+	$(PY) bench/marl_figure.py --runs runs/figure --records results/figure --plan
 
 lint: setup
 	$(PY) -m ruff check .
