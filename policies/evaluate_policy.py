@@ -438,6 +438,33 @@ def reference_kpis(
     return kpis
 
 
+def mixed_phase1(runs: Path, learned: dict[str, dict]) -> list[str]:
+    """A warning line for each row whose seeds began from different Phase I weights (a table
+    grown across machines, :mod:`policies.run_archive`, whose Phase I was trained again by
+    other code): the row then mixes two encoders, and its interval is not one recipe's."""
+    import yaml
+
+    from policies.run_archive import ARCHIVE_FILE, weights_sha256
+
+    lines = []
+    for key, entry in learned.items():
+        found = {}  # seed -> hash, where it can be known (a Phase I file missing: unknown)
+        for name in entry["seeds"]:
+            run = runs / EVAL_ONLY.get(key, key) / name
+            if (run / ARCHIVE_FILE).is_file():
+                digest = json.loads((run / ARCHIVE_FILE).read_text()).get("init_weights_sha256")
+            else:
+                config = yaml.safe_load((run / "config.yaml").read_text()) or {}
+                digest = weights_sha256(config.get("init_ckpt") or "")
+            if digest:
+                found[name] = digest
+        if len(set(found.values())) > 1:
+            which = ", ".join(f"{n} {h[:12]}" for n, h in sorted(found.items()))
+            lines.append(f"**Warning:** row `{key}`'s seeds began from different Phase I "
+                         f"weights ({which}).")  # fmt: skip
+    return lines
+
+
 def write_table(
     runs: Path,
     world: WarehouseConfig,
@@ -460,6 +487,7 @@ def write_table(
         f"world seeds {seed}..{seed + episodes - 1})\n",
     )
     text += "\n" + paired_markdown(ref, learned)
+    text += "".join(f"\n{line}\n" for line in mixed_phase1(runs, learned))
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".md").write_text(text)

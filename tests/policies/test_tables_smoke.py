@@ -153,5 +153,26 @@ def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys)
     assert (records / "none" / "seed1" / "archive.json").is_file()
     table = json.loads((records / "table.json").read_text())
     assert sorted(table["iterations"]["none"]) == ["seed0", "seed1"]
+    assert "began from different Phase I" not in (records / "table.md").read_text()
     assert _bench("ppo_table").main(["--runs", str(records), "--records", str(records)]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
+
+
+def test_a_row_whose_seeds_began_from_different_phase_i_weights_is_flagged(tmp_path):
+    from policies.evaluate_policy import mixed_phase1
+    from policies.run_archive import ARCHIVE_FILE
+
+    learned = {"scalecomm": {"seeds": {"seed0": [], "seed1": []}}, "none": {"seeds": {"seed0": []}}}
+    for name, digest in (("seed0", "a" * 64), ("seed1", "b" * 64)):
+        run = tmp_path / "scalecomm" / name
+        run.mkdir(parents=True)
+        (run / ARCHIVE_FILE).write_text(json.dumps({"init_weights_sha256": digest}))
+    none = tmp_path / "none" / "seed0"
+    none.mkdir(parents=True)
+    (none / "config.yaml").write_text("init_ckpt: ''\n")
+    lines = mixed_phase1(tmp_path, learned)
+    assert lines == ["**Warning:** row `scalecomm`'s seeds began from different Phase I weights "
+                     "(seed0 aaaaaaaaaaaa, seed1 bbbbbbbbbbbb)."]  # fmt: skip
+    (tmp_path / "scalecomm" / "seed1" / ARCHIVE_FILE).write_text(
+        json.dumps({"init_weights_sha256": "a" * 64}))  # fmt: skip
+    assert mixed_phase1(tmp_path, learned) == []
