@@ -13,7 +13,6 @@ run needs does not, and it divides by the cores a cluster gives (``--ray-address
 
 from __future__ import annotations
 
-import json
 import re
 import time
 from collections.abc import Callable, Sequence
@@ -90,23 +89,14 @@ def spent(root: str | Path) -> tuple[float, int, int]:
     spanned (a grid's ``timing.csv`` holds only the stretches that finished inside one call, so
     runs resumed across sessions go short there). Steps logged before the column existed are
     not counted; the third number says how many runs have such steps."""
-    from policies.learning_curves import read_csv
-    from policies.run_archive import ARCHIVE_FILE
+    from policies.run_record import run_cpu_seconds
 
     seconds, runs, partial = 0.0, 0, 0
     for path in sorted(Path(root).rglob("progress.csv")):
-        record = path.with_name(ARCHIVE_FILE)
-        if record.is_file():  # a run's record: its progress.csv is cut to the evaluations
-            facts = json.loads(record.read_text())
-            seconds += facts["cpu_s"]
-            runs += 1
-            partial += not facts["cpu_s_complete"]
-            continue
-        cpu = [row.get("time/cpu_s", float("nan")) for row in read_csv(path)]
-        counted = [c for c in cpu if c == c]  # NaN: a step from before the column
-        seconds += sum(counted)
+        cpu_s, complete = run_cpu_seconds(path.parent)
+        seconds += cpu_s
         runs += 1
-        partial += len(counted) < len(cpu)
+        partial += not complete
     return seconds / 3600.0, runs, partial
 
 

@@ -138,7 +138,7 @@ def held_out_kpis(
     """(per-world KPIs or None, iteration, why None) of the finished run in ``run`` on the
     held-out worlds ``seed..seed + episodes - 1``: from its cache, else from its checkpoint
     (then cached). None for a run still training, or a record not evaluated on these worlds."""
-    from policies.run_archive import ARCHIVE_FILE
+    from policies.run_record import ARCHIVE_FILE
 
     key = f"{world_fingerprint(config)}/{episodes}/{seed}/{'sample' if sample else 'greedy'}"
     key += "/masked" if masked else ""
@@ -182,7 +182,7 @@ def evaluate_runs(
     the runs (each: ``episodes`` held-out episodes)."""
     from tqdm import tqdm
 
-    from policies.run_archive import ARCHIVE_FILE
+    from policies.run_record import ARCHIVE_FILE
 
     def is_run(folder: Path) -> bool:
         return (folder / "checkpoint.pt").is_file() or (folder / ARCHIVE_FILE).is_file()
@@ -444,7 +444,7 @@ def mixed_phase1(runs: Path, learned: dict[str, dict]) -> list[str]:
     other code): the row then mixes two encoders, and its interval is not one recipe's."""
     import yaml
 
-    from policies.run_archive import ARCHIVE_FILE, weights_sha256
+    from policies.run_record import ARCHIVE_FILE, weights_sha256
 
     lines = []
     for key, entry in learned.items():

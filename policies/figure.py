@@ -144,7 +144,7 @@ def archived_score(run: Path, episodes: int | None, masked: bool) -> float | Non
     """:func:`checkpoint_score` of a run's record (:mod:`policies.run_archive`: no checkpoint,
     the scores it was archived with); None for a score it was not archived with, or a folder
     that is no record."""
-    from policies.run_archive import ARCHIVE_FILE
+    from policies.run_record import ARCHIVE_FILE
 
     record, cache = Path(run) / ARCHIVE_FILE, Path(run) / FINAL_EVAL_FILE
     if not (record.is_file() and cache.is_file()):

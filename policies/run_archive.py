@@ -38,8 +38,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-ARCHIVE_FILE = "archive.json"
-"""The record's own facts (see the module docstring); its presence marks a folder archived."""
+from policies.run_record import ARCHIVE_FILE, run_cpu_seconds, weights_sha256
 
 KEPT_FILES = ("config.yaml", "phase1_losses.csv", "rule_eval.json")
 """Copied as they are (a Phase I loss curve is one row per SSL epoch: small; the rule's cached
@@ -101,38 +100,11 @@ def _scores(run: Path, config: dict, episodes: list[int]) -> str:
     return ""
 
 
-def weights_sha256(path: str) -> str:
-    """A hash of the tensors of the Phase I checkpoint a run started from ('' for none, or one
-    no longer there): a table's later seeds, trained on another machine from a Phase I trained
-    again, can be checked to start from the same encoder as the recorded ones. The tensors
-    alone: two trainings of the same Phase I give identical tensors in files that differ (the
-    file records where it was written)."""
-    import hashlib
-
-    import torch
-
-    if not path or not Path(path).is_file():
-        return ""
-    digest = hashlib.sha256()
-
-    def walk(value, key: str) -> None:
-        if isinstance(value, dict):
-            for k in sorted(value, key=str):
-                walk(value[k], f"{key}/{k}")
-        elif torch.is_tensor(value):
-            digest.update(key.encode())
-            digest.update(value.detach().cpu().contiguous().numpy().tobytes())
-
-    walk(torch.load(path, map_location="cpu", weights_only=False), "")
-    return digest.hexdigest()
-
-
 def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
     """Write ``run``'s record to ``record`` (see the module docstring); returns what happened."""
     import yaml
 
     from policies.checkpoint import load_checkpoint
-    from policies.cost import spent
     from policies.evaluate_policy import HELD_OUT_FILE
     from policies.figure import FINAL_EVAL_FILE, run_history
     from policies.learning_curves import read_csv, write_csv
@@ -169,12 +141,12 @@ def archive_run(run: Path, record: Path, episodes: list[int]) -> str:
         if (run / name).is_file():
             shutil.copy2(run / name, record / name)
     write_csv(thin_rows(read_csv(run / "progress.csv")), record / "progress.csv")
-    cpu_hours, _, uncounted = spent(run)
+    cpu_s, complete = run_cpu_seconds(run)
     facts = {
         "iteration": iteration,
         "learning_steps": len(history),
-        "cpu_s": round(cpu_hours * 3600.0, 3),
-        "cpu_s_complete": not uncounted,
+        "cpu_s": round(cpu_s, 3),
+        "cpu_s_complete": complete,
         "revisions": ckpt.get("revisions", []),
         "init_weights_sha256": weights_sha256(config.get("init_ckpt") or ""),
         "archived_from": str(run),

@@ -13,7 +13,8 @@ from policies.cli import archive_main, train_main
 from policies.cost import spent
 from policies.figure import checkpoint_score, final_scores, load_runs, message_worth
 from policies.learning_curves import read_csv
-from policies.run_archive import ARCHIVE_FILE, archive, thin_rows
+from policies.run_archive import archive, thin_rows
+from policies.run_record import ARCHIVE_FILE
 
 NAN = math.nan
 
@@ -112,7 +113,7 @@ def test_bad_input_is_one_line_and_writes_nothing(trained, tmp_path, capsys):
 def test_the_phase_i_hash_is_of_the_weights_not_the_file(tmp_path):
     import torch
 
-    from policies.run_archive import weights_sha256
+    from policies.run_record import weights_sha256
 
     weights = {"encoder": {"w": torch.arange(6.0).reshape(2, 3)}, "iteration": 3}
     torch.save({**weights, "out": "/tmp/a"}, tmp_path / "a.pt")

@@ -85,7 +85,7 @@ def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys)
     assert not (records / "scratch").exists()  # the checkpoint still training
     assert (records / "table.md").read_text() == text
     assert not list(records.rglob("checkpoint.pt"))
-    from policies.run_archive import weights_sha256
+    from policies.run_record import weights_sha256
 
     phase1 = runs / "ssl" / "scalecomm" / "checkpoint.pt"
     facts = json.loads((records / "dial" / "seed0" / "archive.json").read_text())
@@ -160,7 +160,7 @@ def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys)
 
 def test_a_row_whose_seeds_began_from_different_phase_i_weights_is_flagged(tmp_path):
     from policies.evaluate_policy import mixed_phase1
-    from policies.run_archive import ARCHIVE_FILE
+    from policies.run_record import ARCHIVE_FILE
 
     learned = {"scalecomm": {"seeds": {"seed0": [], "seed1": []}}, "none": {"seeds": {"seed0": []}}}
     for name, digest in (("seed0", "a" * 64), ("seed1", "b" * 64)):

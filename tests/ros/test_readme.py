@@ -46,6 +46,7 @@ BUDGETS = {
     "python -m sim_world.evaluate": "--episodes 2 --steps 30",
     "python -m sim_world.demo": "--steps 30",
     "python bench/reference_policies.py": "--episodes 1",
+    "scalecomm archive": "--episodes 20",  # the final policy on 20 more episodes, not 10,000
 }
 RUN_AS_WRITTEN = (
     "scalecomm bandwidth",
