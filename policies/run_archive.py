@@ -1,7 +1,7 @@
 """A finished run's record, small enough for git: what the figure, the anchors and the cost
 report read, without the checkpoint.
 
-    python -m policies archive --runs runs/marl20_grid --to results/marl20_grid --episodes 10000
+    python -m policies archive --runs runs/figure --to results/figure --episodes 10000
 
 ``runs/`` stays on the machine that trained it, and these machines get replaced between
 sessions: twice a whole set of runs at the sources' budget went with one. So each run that has
