@@ -20,7 +20,8 @@ they read ``runs/``):
 - a warehouse run's ``held_out_kpis.json``: its KPIs on every held-out world its throughput
   table played (:func:`policies.evaluate_policy.held_out_kpis`; a run no table has evaluated
   yet is left out), so ``scalecomm eval --runs results/...`` makes the table again;
-- the root's own small files (``table.*``, ``reference_kpis.json``, ``timing.csv``);
+- the root's own small files (``table.*``, ``reference_kpis.json``; ``timing.csv`` gains the
+  rows of each machine's grid);
 - ``archive.json``: the run's CPU seconds over every session (the thinned ``progress.csv`` no
   longer sums to them), its learning steps, the code revisions that trained it, the hash of
   the Phase I weights it started from, and where and when it was archived.
@@ -173,6 +174,21 @@ def recorded(record: Path, settings) -> bool:
     return matches(config, settings)
 
 
+def _copy_root_file(path: Path, kept: Path) -> None:
+    """A root file into the records: a CSV log (the grid's ``timing.csv``) gains the rows it
+    lacks, since each machine's grid logged only its own runs; any other file is replaced (a
+    table is made again from the records)."""
+    if path.suffix != ".csv" or not kept.is_file():
+        shutil.copy2(path, kept)
+        return
+    old, new = kept.read_text().splitlines(), path.read_text().splitlines()
+    if old[:1] != new[:1]:  # another header: the newer file's format wins
+        shutil.copy2(path, kept)
+        return
+    rows = old + [line for line in new[1:] if line not in set(old[1:])]
+    kept.write_text("\n".join(rows) + "\n")
+
+
 def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = None
             ) -> list[Archived]:  # fmt: skip
     """Record every finished run under ``root`` in ``dest`` (same relative paths)."""
@@ -185,7 +201,7 @@ def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = Non
     for path in sorted(root.iterdir()):
         if path.suffix in ROOT_FILES and path.is_file() and path.stat().st_size <= ROOT_FILE_BYTES:
             dest.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(path, dest / path.name)
+            _copy_root_file(path, dest / path.name)
     for run in run_folders(root):
         record = dest / run.relative_to(root)
         why = archive_run(run, record, list(episodes or []))

@@ -4,7 +4,9 @@ reference rows and the paired comparisons."""
 
 from __future__ import annotations
 
+import csv
 import json
+from pathlib import Path
 
 import pytest
 
@@ -151,6 +153,8 @@ def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys)
     assert call(tmp_path / "machine_b", ["0", "1"]) == 0
     assert not (tmp_path / "machine_b" / "none" / "seed0").exists()  # recorded: not trained
     assert (records / "none" / "seed1" / "archive.json").is_file()
+    timed = [r["run"] for r in csv.DictReader(open(records / "timing.csv"))]
+    assert [Path(r).name for r in timed] == ["seed0", "seed1"]  # both machines' grids
     table = json.loads((records / "table.json").read_text())
     assert sorted(table["iterations"]["none"]) == ["seed0", "seed1"]
     assert "began from different Phase I" not in (records / "table.md").read_text()
