@@ -13,6 +13,7 @@ from __future__ import annotations
 import os
 import re
 import shlex
+import shutil
 import subprocess
 from pathlib import Path
 
@@ -146,7 +147,13 @@ def _scratch(tmp_path: Path) -> dict[str, str]:
     work = tmp_path / "work"
     work.mkdir()
     for entry in REPO.iterdir():
-        if entry.name not in (".git", "runs", "out", ".venv") and not entry.name.endswith(".mcap"):
+        if entry.name == "results":
+            # Copied, not linked: `scalecomm archive --to results/...` writes records, and a
+            # link would write them into the checkout (a test's record once landed in git).
+            shutil.copytree(entry, work / entry.name)
+        elif entry.name not in (".git", "runs", "out", ".venv") and not entry.name.endswith(
+            ".mcap"
+        ):
             (work / entry.name).symlink_to(entry)
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
@@ -156,6 +163,11 @@ def _scratch(tmp_path: Path) -> dict[str, str]:
         wrapper.write_text(f'#!/bin/sh\nexec {shlex.quote(PYTHON)}{run} "$@"\n')
         wrapper.chmod(0o755)
     return {"PATH": f"{bin_dir}:{os.environ['PATH']}", "WORK": str(work)}
+
+
+def _files_under(folder: Path) -> dict[str, float]:
+    """Each file under `folder` with its modification time: what a block must leave as it was."""
+    return {str(f): f.stat().st_mtime for f in folder.rglob("*") if f.is_file()}
 
 
 def test_readme_has_the_blocks_this_test_knows():
@@ -171,6 +183,7 @@ def test_readme_has_the_blocks_this_test_knows():
 def test_readme_block_runs(index, tmp_path, ros_env):
     lang, block = readme_blocks()[index]
     scratch = _scratch(tmp_path)
+    records_before = _files_under(REPO / "results")
     env = {**ros_env, "PATH": scratch["PATH"], "MPLBACKEND": "Agg", "PYTHONPATH": str(REPO)}
     env.pop("SCALECOMM_FLEET_KEY_FILE")  # a README reader has none: the block says how
     if lang == "python":
@@ -201,6 +214,7 @@ def test_readme_block_runs(index, tmp_path, ros_env):
     )
     assert run.returncode == 0, f"{script}\n--- stdout\n{run.stdout}\n--- stderr\n{run.stderr}"
     assert "Traceback" not in run.stderr, run.stderr
+    assert _files_under(REPO / "results") == records_before, "a README block wrote into results/"
     if "make demo" in commands(block):
         # What a viewer opening the demo's recording gets (README "Seeing the fleet").
         assert_fleet_visible(Path(scratch["WORK"]) / "out" / "demo" / "demo_0.mcap")
