@@ -1,6 +1,11 @@
 """Where a learning step of the one trainer goes: the functions and torch ops by their own CPU.
 
     python bench/trainer_profile.py --env pp-7x7 --method none --recurrent [--iterations 6]
+    python bench/trainer_profile.py --env warehouse --method scalecomm --init scratch \
+        --scenario decentralised --layout medium --iterations 3
+
+Flags this script does not know go to ``scalecomm train`` as they are (``--init``, ``--layout``,
+``--set KEY=VALUE``...).
 
 Trains ``--iterations`` learning steps (one torch thread, no evaluations, nothing kept) under
 ``cProfile`` and prints the ``--top`` entries by their own time. A torch op is one entry
@@ -35,7 +40,7 @@ def main(argv=None) -> int:
     parser.add_argument("--recurrent", action="store_true", help="a GRU policy")
     parser.add_argument("--iterations", type=count(), default=6, help="learning steps")
     parser.add_argument("--top", type=count(), default=25, help="entries printed")
-    args = parser.parse_args(argv)
+    args, train_flags = parser.parse_known_args(argv)
 
     import torch
 
@@ -47,6 +52,7 @@ def main(argv=None) -> int:
                 "--iterations", str(args.iterations), "--set", "eval_episodes=0",
                 "--set", "tensorboard=false"]  # fmt: skip
         argv += ["--recurrent"] if args.recurrent else []
+        argv += train_flags
         profile = cProfile.Profile()
         profile.enable()
         code = train_main(argv)

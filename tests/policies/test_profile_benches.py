@@ -16,9 +16,11 @@ def test_memory_replay_times_ours_against_torchs_gru(capsys):
 
 def test_trainer_profile_lists_the_backward_of_a_recurrent_update(capsys):
     argv = ["--env", "tj-easy", "--method", "none", "--recurrent", "--iterations", "1"]
-    assert bench_module("trainer_profile").main([*argv, "--top", "400"]) == 0
+    # --seed is not the script's own: it goes to scalecomm train as written
+    assert bench_module("trainer_profile").main([*argv, "--top", "400", "--seed", "3"]) == 0
     out = capsys.readouterr().out
     assert "run_backward" in out and "Ordered by: internal time" in out
+    assert "seed 3 ->" in out
 
 
 def test_eval_speed_pairs_the_two_loops_on_the_same_episodes(capsys):
