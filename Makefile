@@ -118,8 +118,9 @@ bench-shared-queue: setup
 
 # The paper's benchmark figure at the sources' budgets: Traffic-Junction, Predator-Prey, Find-Goal
 # x 6 communication methods x 5 seeds, recurrent, 6.1 M env steps a run (`make plan-marl` prices
-# what is left: about 80 CPU hours from nothing, days on 2 cores, a run's time on a Ray cluster
-# with --ray-address; resumes where it stopped, and skips what results/figure records).
+# what is left: about 34 CPU hours from nothing, and runs cost 1.3-1.5x their price; a day on 2
+# cores, a run's time on a Ray cluster with --ray-address; resumes where it stopped, and skips
+# what results/figure records).
 bench-marl: setup
 	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --out docs/marl_benchmarks.png --table results/figure/table.md
 
