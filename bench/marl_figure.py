@@ -23,7 +23,8 @@ arguments (an unknown env or
 method, a budget below 1): one ``error:`` line, exit 2, nothing started. ``--plan`` trains
 nothing: it measures each (benchmark, method) for a few learning steps and prints what the runs
 still to train will cost in CPU hours, and in hours on this machine's cores
-(:mod:`policies.cost`).
+(:mod:`policies.cost`); with ``--records``, also what the recorded runs of each config cost
+against that price, and the total at their ratio.
 """
 
 from __future__ import annotations
@@ -120,7 +121,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--plan", action="store_true",
         help="train nothing: measure each config for a few learning steps and print what the "
-        "runs still to train will cost, in CPU hours (policies.cost)",
+        "runs still to train will cost, in CPU hours (policies.cost); with --records, also "
+        "what the recorded runs cost against that price",
     )  # fmt: skip
     parser.add_argument(
         "--records", metavar="DIR",
@@ -145,7 +147,8 @@ def main(argv=None) -> int:
         records,
     )  # fmt: skip
     if args.plan:
-        print(plan_table(plan(tasks, progress=not args.no_progress), os.cpu_count() or 1))
+        rows = plan(tasks, progress=not args.no_progress, records=records)
+        print(plan_table(rows, os.cpu_count() or 1))
         return 0
     for line in resume_notes([(t.key, t.out) for t in tasks]):
         print(line, file=sys.stderr)

@@ -30,8 +30,8 @@ With ``--records results/NAME`` (in git: the machines are replaced between sessi
 train, and the table is made from the records too (``<records>/table``).
 
 ``--plan`` trains nothing: it measures each row for a few learning steps and prints what the
-runs still to train will cost in CPU hours
-(:mod:`policies.cost`).
+runs still to train will cost in CPU hours (:mod:`policies.cost`); with ``--records``, also
+what the recorded runs of each row cost against that price, and the total at their ratio.
 """
 
 import os
@@ -194,7 +194,7 @@ def print_plan(args) -> int:
             cmd += [f for item in args.set for f in ("--set", item)]
             tasks.append(Task(f"{row}/seed{seed}", "policies.cli:timed_command", {"argv": cmd},
                               str(run)))  # fmt: skip
-    print(plan_table(plan(tasks), os.cpu_count() or 1))
+    print(plan_table(plan(tasks, records=args.records), os.cpu_count() or 1))
     methods = sorted({phase1_of(row) for row in args.rows} - {""})
     missing = [m for m in methods if not (ssl_dir(args) / m / "checkpoint.pt").is_file()]
     if missing:
@@ -230,7 +230,8 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--plan", action="store_true",
         help="train nothing: measure each row for a few learning steps and print what the runs "
-        "still to train will cost, in CPU hours (policies.cost)",
+        "still to train will cost, in CPU hours (policies.cost); with --records, also what "
+        "the recorded runs cost against that price",
     )  # fmt: skip
     parser.add_argument(
         "--records", metavar="DIR",

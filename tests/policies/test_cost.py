@@ -99,3 +99,45 @@ def test_what_a_grid_spent_sums_every_sessions_steps_and_names_the_uncounted(tmp
         tmp_path
     )
     assert spent(tmp_path / "nothing") == (0.0, 0, 0)
+
+
+def _record(folder: Path, cfg, cpu_s: float, learning_steps: int | None = None) -> None:
+    """A finished run's record as scalecomm archive writes it: its config and its archive.json."""
+    import json
+    from dataclasses import asdict
+
+    import yaml
+
+    folder.mkdir(parents=True)
+    (folder / "config.yaml").write_text(yaml.safe_dump(asdict(cfg)))
+    steps = cfg.iterations if learning_steps is None else learning_steps
+    facts = {"learning_steps": steps, "cpu_s": cpu_s, "cpu_s_complete": True}
+    (folder / "archive.json").write_text(json.dumps(facts))
+
+
+def test_a_plan_sets_the_recorded_runs_against_their_price_and_totals_at_that_ratio(tmp_path):
+    figure = _figure_module()
+    records = tmp_path / "records"
+    tasks = figure.grid_tasks(
+        tmp_path / "runs", ["tj-easy"], ["none"], [2], iterations=10, memory="gru", records=records
+    )
+    cfg = task_config(tasks[0])
+    _record(records / "tj-easy/none-gru/seed0", cfg, 150.0)
+    _record(records / "tj-easy/none-gru/seed1", cfg, 250.0)
+    # neither counts: a run of another budget, and one whose record says it stopped short
+    _record(records / "tj-easy/none-gru/seed3", replace(cfg, iterations=20), 999.0)
+    _record(records / "tj-easy/none-gru/seed4", cfg, 999.0, learning_steps=4)
+
+    def fake(cfg):
+        return RunCost(setup_s=0.0, step_s=10.0, eval_s=0.0)
+
+    (row,) = plan(tasks, measure_cost=fake, progress=False, records=records)
+    assert row.recorded_s == (150.0, 250.0) and row.run_price_s == pytest.approx(100.0)
+    text = plan_table([row], cores=2)
+    assert "| 2: 200 (2.00x) |" in text
+    assert "The 2 recorded runs of these configs cost 2.00x their price; at that: " in text
+    hours = row.cpu_hours
+    assert f"at that: {2 * hours:.1f} CPU hours, about {hours:.1f} hours on 2 cores" in text
+    # without records the table is as before: no column, no second total
+    (bare,) = plan(tasks, measure_cost=fake, progress=False)
+    assert "recorded runs" not in plan_table([bare], cores=2)
