@@ -36,7 +36,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 from policies.benchmarks import FIGURE_ENVS, MEMORY, SEEDS, matrix, run_dir  # noqa: E402
-from policies.cli import OneLineParser, figure_main, parse, returns_code  # noqa: E402
+from policies.cli import (  # noqa: E402
+    OneLineParser,
+    figure_main,
+    parse,
+    refuse_bad_train_flags,
+    returns_code,
+)
 from policies.cost import plan, plan_table, spent_line  # noqa: E402
 from policies.grid import (  # noqa: E402
     RESULT_FILE,
@@ -44,6 +50,7 @@ from policies.grid import (  # noqa: E402
     add_grid_arguments,
     cpu_hours,
     record_timing,
+    refuse_bad_grid_arguments,
     report,
     resume_notes,
     run_grid,
@@ -137,6 +144,16 @@ def main(argv=None) -> int:
     )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
+    refuse_bad_grid_arguments(parser, args)
+    # a value given twice is one run, not two grid tasks of one key
+    args.envs, args.methods, args.seeds = (
+        list(dict.fromkeys(values)) for values in (args.envs, args.methods, args.seeds)
+    )
+    for env, method, _ in matrix(args.envs, args.methods, args.seeds[:1]):
+        flags = ["--env", env, "--method", method]
+        flags += ["--recurrent", args.recurrent] if args.recurrent != "none" else []
+        flags += ["--iterations", str(args.iterations)] if args.iterations else []
+        refuse_bad_train_flags(parser, flags + [f for item in args.set for f in ("--set", item)])
     runs, threads = Path(args.runs), args.threads_per_run or 1
     records = Path(args.records) if args.records else None
     if records is not None and records.resolve() == runs.resolve():

@@ -41,13 +41,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 os.chdir(ROOT)  # run folders are relative to the repository, on every node
-from policies.cli import OneLineParser, parse, returns_code  # noqa: E402
+from policies.cli import (  # noqa: E402
+    OneLineParser,
+    parse,
+    refuse_bad_ssl_flags,
+    refuse_bad_train_flags,
+    returns_code,
+)
 from policies.evaluate_policy import EVAL_ONLY, TABLE_ROWS  # noqa: E402
 from policies.grid import (  # noqa: E402
     Task,
     add_grid_arguments,
     cpu_hours,
     record_timing,
+    refuse_bad_grid_arguments,
     report,
     resume_notes,
     run_grid,
@@ -242,9 +249,15 @@ def main(argv=None) -> int:
     )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
+    refuse_bad_grid_arguments(parser, args)
+    args.seeds = list(dict.fromkeys(args.seeds))  # a seed given twice is one run
     if "masked" in args.rows and "scalecomm" not in args.rows:
         args.rows.append("scalecomm")  # the masked row evaluates the scalecomm runs
-    args.rows = [r for r in args.rows if r in ROWS]
+    args.rows = list(dict.fromkeys(r for r in args.rows if r in ROWS))
+    for row in args.rows:  # every row's flags and the world make a config, or nothing starts
+        flags = [*ROWS[row], *world_flags(args), "--iterations", str(args.iterations)]
+        refuse_bad_train_flags(parser, flags + [f for item in args.set for f in ("--set", item)])
+    refuse_bad_ssl_flags(parser, args.ssl_set)
     if args.plan:
         return print_plan(args)
     if args.records and Path(args.records).resolve() == Path(args.runs).resolve():

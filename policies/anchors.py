@@ -160,8 +160,18 @@ class Reproduction:
         """The finished seeds' final scores (a seed still training has no final score yet)."""
         finished = [r for r in self.runs if r.finished]
         if self.episodes:
-            return [checkpoint_score(r.path, self.episodes) for r in finished]
+            scores = (checkpoint_score(r.path, self.episodes) for r in finished)
+            return [score for score in scores if score is not None]
         return final_scores(finished, self.anchor.env)
+
+    @property
+    def unscored(self) -> int:
+        """Finished seeds without a score on ``episodes`` episodes: records archived with other
+        ``--episodes`` (no checkpoint to play them again), left out of the mean."""
+        if not self.episodes:
+            return 0
+        finished = [r for r in self.runs if r.finished]
+        return sum(checkpoint_score(r.path, self.episodes) is None for r in finished)
 
     @property
     def training(self) -> int:
@@ -271,6 +281,8 @@ def table(found: list[Reproduction]) -> str:
             seeds = str(len(scores)) + (
                 f" (+{rep.training} still training)" if rep.training else ""
             )
+            if rep.unscored:
+                seeds += f" (+{rep.unscored} recorded without {rep.episodes:,} episodes)"
             m, h = mean_ci(scores)
             if not scores:
                 ours, diff, goal = "no run yet", "", ""

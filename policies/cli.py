@@ -360,6 +360,26 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
     return make_config(env, method, args.config, overrides, base=base)
 
 
+def refuse_bad_train_flags(parser: argparse.ArgumentParser, argv: Sequence[str]) -> None:
+    """A grid's check before it starts anything: the ``scalecomm train`` flags of one of its
+    runs must make a config (known ``--set`` keys and values, a known world), or the grid is
+    refused in one ``error:`` line (exit 2) instead of starting runs that all fail."""
+    try:
+        train_config_from_args(parse(train_parser(), list(argv)))
+    except (ValueError, LayoutError) as err:
+        parser.error(str(err))
+
+
+def refuse_bad_ssl_flags(parser: argparse.ArgumentParser, sets: Sequence[str]) -> None:
+    """As :func:`refuse_bad_train_flags`, for the Phase I ``--set``s a table passes on."""
+    from policies.ssl import SSLConfig
+
+    try:
+        load_config(SSLConfig, None, list(sets))
+    except ValueError as err:
+        parser.error(str(err))
+
+
 def default_run_dir(cfg) -> Path:
     suffix = f"-{cfg.policy.memory}" if cfg.recurrent else ""
     return Path("runs/train") / cfg.env / f"{cfg.method}{suffix}" / f"seed{cfg.seed}"

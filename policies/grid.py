@@ -235,6 +235,13 @@ def add_grid_arguments(parser) -> None:
     )  # fmt: skip
 
 
+def refuse_bad_grid_arguments(parser, args) -> None:
+    """The flags of :func:`add_grid_arguments` that cannot go together, refused before anything
+    starts (the parser's one ``error:`` line, exit 2)."""
+    if args.backend == "serial" and args.ray_address:
+        parser.error(f"--ray-address {args.ray_address} needs --backend ray, not serial")
+
+
 TIMING_FIELDS = ("run", "wall_s", "cpu_s")
 
 

@@ -71,7 +71,8 @@ def test_measure_times_learning_steps_and_an_evaluation_in_cpu_seconds():
 def test_the_figure_plan_trains_nothing_and_prints_the_cost(tmp_path, capsys):
     figure = _figure_module()
     runs = tmp_path / "runs"
-    argv = ["--plan", "--runs", str(runs), "--envs", "tj-easy", "--methods", "none", "--seeds", "0"]
+    argv = ["--plan", "--runs", str(runs), "--envs", "tj-easy", "--methods", "none", "none"]
+    argv += ["--seeds", "0", "0"]  # a value given twice is one run
     argv += ["--iterations", "3", "--no-progress", *(x for s in SETS for x in ("--set", s))]
     assert figure.main(argv) == 0
     out = capsys.readouterr().out

@@ -80,6 +80,21 @@ def test_a_record_reads_as_its_run_without_the_checkpoint(trained, tmp_path):
     assert checkpoint_score(record, 99) is None  # not archived with: no checkpoint to ask
 
 
+def test_anchors_leave_out_records_without_the_episodes_asked_and_say_so(trained, tmp_path):
+    from policies.anchors import ANCHORS, Reproduction, table
+    from policies.figure import run_history
+
+    dest = tmp_path / "results"
+    assert archive_main(["--runs", str(trained), "--to", str(dest), "--episodes", "12"]) == 0
+    record = run_history(dest / "tj-easy" / "dial-gru" / "seed0" / "progress.csv")
+    anchor = next(a for a in ANCHORS if a.env == "tj-easy" and a.method == "dial")
+    on_12 = Reproduction(anchor, [record], episodes=12)
+    assert on_12.scores == [checkpoint_score(record.path, 12)] and on_12.unscored == 0
+    on_99 = Reproduction(anchor, [record], episodes=99)  # no checkpoint to play 99 on
+    assert on_99.scores == [] and on_99.unscored == 1
+    assert "| 0 (+1 recorded without 99 episodes) | no run yet |" in table([on_99])
+
+
 def test_training_runs_are_left_out_and_records_up_to_date_not_redone(trained, tmp_path):
     training = tmp_path / "runs" / "tj-easy" / "dial-gru" / "seed1"
     _train(training, iterations=1)

@@ -109,7 +109,11 @@ def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys)
 @pytest.mark.parametrize(
     "argv, message",
     [(["--rows", "no-such-row"], "no-such-row"), (["--iterations", "0"], "must be"),
-     (["--seeds", "-2"], "must be")],
+     (["--seeds", "-2"], "must be"), (["--set", "nope=1"], "unknown keys ['nope']"),
+     (["--scenario", "no-such-world"], "unknown scenario 'no-such-world'"),
+     (["--layout", "no-such-layout"], "no-such-layout"),
+     (["--ssl-set", "nope=1"], "unknown keys ['nope']"),
+     (["--backend", "serial", "--ray-address", "auto"], "needs --backend ray")],
 )  # fmt: skip
 def test_the_table_runner_refuses_bad_input_in_one_line_and_starts_nothing(
     tmp_path, capsys, argv, message
@@ -125,7 +129,8 @@ def test_ppo_table_plan_prices_the_rows_left_and_trains_nothing(tmp_path, capsys
     to train; a run already at --iterations is not priced; nothing is trained or written."""
     runs = tmp_path / "table"
     argv = ["--scenario", "decentralised", "--runs", str(runs), "--rows", "none", "scalecomm",
-            "--seeds", "0", "1", "--iterations", "3", "--plan"]  # fmt: skip
+            "none", "--seeds", "0", "1", "1", "--iterations", "3", "--plan"]  # fmt: skip
+    # (a row or seed given twice is one run)
     argv += [f for item in TINY_PPO for f in ("--set", item)]
     table = _bench("ppo_table")
     assert table.main(argv) == 0

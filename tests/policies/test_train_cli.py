@@ -310,6 +310,10 @@ def test_a_figure_run_cut_short_resumes_to_its_budget_and_says_when_other_code_b
         (["--envs", "warehouse"], "warehouse"),
         (["--iterations", "0"], "must be"),
         (["--seeds", "-1"], "must be"),
+        (["--set", "nope=1"], "unknown keys ['nope']"),
+        (["--set", "lr=abc"], "TrainConfig.lr: expected a number"),
+        (["--set", "iterations=0"], "iterations must be >= 1"),
+        (["--backend", "serial", "--ray-address", "auto"], "needs --backend ray"),
     ],
 )
 def test_the_figure_runner_refuses_bad_input_in_one_line_and_starts_nothing(
