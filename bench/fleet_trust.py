@@ -138,14 +138,12 @@ def flood(runs: int) -> None:
 
 
 def curve(policy: str | None, scenario: str, layout: str | None, episodes: int, seed: int) -> None:
-
-    import numpy as np
-
     from policies.evaluate_policy import evaluate_policy_file
     from policies.export import find_default_policy
     from policies.runtime import PolicyRuntime, run_lockstep_episode
     from sim_world.config import world_config
     from sim_world.obs_layout import observation_layout_of
+    from sim_world.stats import mean_sd
 
     world = world_config(scenario, layout)
     if policy is None:  # the shipped policy that fits this world, as an agent would pick it
@@ -162,17 +160,14 @@ def curve(policy: str | None, scenario: str, layout: str | None, episodes: int, 
             ]
             for e in range(episodes)
         ]
-        mean = float(np.mean(kpis))
+        mean, sd = mean_sd(kpis)
         base = mean if base is None else base
-        print(
-            f"| {loss:.0%} | {mean:.2f} ± {np.std(kpis, ddof=1):.2f} | {mean - base:+.2f} |",
-            flush=True,
-        )
+        print(f"| {loss:.0%} | {mean:.2f} ± {sd:.2f} | {mean - base:+.2f} |", flush=True)
     masked = evaluate_policy_file(policy, world, episodes, seed, False, None, True)
-    values = [k["deliveries"] for k in masked]
+    mean, sd = mean_sd([k["deliveries"] for k in masked])
     print(
-        f"| peers masked (scalecomm eval --mask-peers) | {np.mean(values):.2f} ± "
-        f"{np.std(values, ddof=1):.2f} | {np.mean(values) - base:+.2f} |"
+        f"| peers masked (scalecomm eval --mask-peers) | {mean:.2f} ± {sd:.2f} | "
+        f"{mean - base:+.2f} |"
     )
 
 

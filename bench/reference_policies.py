@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from sim_world.allocators import ALLOCATORS  # noqa: E402
 from sim_world.config import WarehouseConfig, world_config  # noqa: E402
 from sim_world.evaluate import paired_difference, run_episodes  # noqa: E402
+from sim_world.stats import mean_sd  # noqa: E402
 
 COLUMNS = (
     "deliveries",
@@ -73,8 +74,7 @@ def main(argv=None) -> int:
     delivered, bid_bytes = {}, 0.0
     for name in ALLOCATORS:
         kpis, _ = run_episodes(name, config, args.episodes, args.seed)
-        cells = [f"{np.mean([e[k] for e in kpis]):.2f} ± {np.std([e[k] for e in kpis], ddof=1):.2f}"
-                 for k in COLUMNS]  # fmt: skip
+        cells = ["{:.2f} ± {:.2f}".format(*mean_sd([e[k] for e in kpis])) for k in COLUMNS]
         print(f"| {name} | " + " | ".join(cells) + " |")
         delivered[name] = np.array([e["deliveries"] for e in kpis])
         if name == "auction":

@@ -38,6 +38,7 @@ from policies.repr_metrics import (
 from policies.ssl import ABLATIONS, SSLConfig, Trainer, write_outputs
 from sim_world.config_io import apply_override, config_from_dict, config_to_dict
 from sim_world.obs_layout import STEP_SHARED_FIELDS
+from sim_world.stats import mean_sd
 
 VARIANTS: dict[str, tuple[str, str, list[str]]] = {
     # key: (table label, method, ablation overrides)
@@ -246,7 +247,7 @@ def _record(variant: str, seed: int, metrics: dict, result) -> dict:
 
 
 def summarise(records: list[dict]) -> dict[str, dict[str, tuple[float, float, int]]]:
-    """variant -> column -> (mean, sd (ddof=1, 0 for one seed), seeds)."""
+    """variant -> column -> (mean, sample sd (sim_world.stats; 0 for one seed), seeds)."""
     columns = [*METRICS, "seconds_per_epoch", "cpu_seconds_per_epoch"]
     summary: dict[str, dict[str, tuple[float, float, int]]] = {}
     for variant in LABELS:
@@ -255,9 +256,9 @@ def summarise(records: list[dict]) -> dict[str, dict[str, tuple[float, float, in
             continue
         summary[variant] = {}
         for col in columns:
-            values = np.array([r.get(col, np.nan) for r in rows], dtype=float)
-            sd = float(values.std(ddof=1)) if len(values) > 1 else 0.0
-            summary[variant][col] = (float(values.mean()), sd, len(values))
+            values = [r.get(col, np.nan) for r in rows]
+            mean, sd = mean_sd(values)
+            summary[variant][col] = (mean, sd if len(values) > 1 else 0.0, len(values))
     return summary
 
 

@@ -25,7 +25,7 @@ from policies.benchmarks import FIGURE_ENVS, FINAL_EVALS, PAPER, label
 from policies.learning_curves import read_csv
 from policies.methods import FIGURE_METHODS
 from sim_world.marl import benchmark
-from sim_world.stats import mean_ci, seeds_to_separate
+from sim_world.stats import mean_ci, pooled_sd, seeds_to_separate
 
 METHODS = FIGURE_METHODS
 
@@ -306,10 +306,10 @@ def seeds_needed_note(env: str, panel: dict) -> str:
     10 % apart, at its seed-to-seed spread (the per-method sds pooled); '' without any method
     of two seeds or more."""
     per_method = [final_scores(h, env) for h in panel.values()]
-    variances = [np.var(s, ddof=1) for s in per_method if len(s) > 1]
-    if not variances:
+    sd = pooled_sd(per_method)
+    if math.isnan(sd):
         return ""
-    sd = float(np.sqrt(np.mean(variances)))
+    pooled = sum(len(scores) > 1 for scores in per_method)
     everything = [x for s in per_method for x in s]
     difference = SEPARATE * abs(float(np.mean(everything)))
     n = seeds_to_separate(sd, difference)
@@ -318,5 +318,5 @@ def seeds_needed_note(env: str, panel: dict) -> str:
     return (
         f"{env}: {need} seeds per method separate two methods 10 % apart "
         f"({difference:.1f}, 10 % of the panel's mean) at its seed sd {sd:.1f} "
-        f"(pooled over {len(variances)} methods); the fewest any method has here: {have}"
+        f"(pooled over {pooled} methods); the fewest any method has here: {have}"
     )

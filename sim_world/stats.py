@@ -27,6 +27,17 @@ def mean_sd(values) -> tuple[float, float]:
     return float(v.mean()), sd
 
 
+def pooled_sd(groups) -> float:
+    """The spread shared by several groups (a panel's methods, each over its seeds): the square
+    root of their sample variances weighted by their degrees of freedom,
+    ``sqrt(sum((n_i - 1) s_i^2) / sum(n_i - 1))``; groups of one value add nothing, and nan
+    when no group has two."""
+    sizes = [np.asarray(g, dtype=np.float64) for g in groups]
+    spread = [(v.size - DDOF, float(v.var(ddof=DDOF))) for v in sizes if v.size > DDOF]
+    dof = sum(n for n, _ in spread)
+    return math.sqrt(sum(n * var for n, var in spread) / dof) if dof else math.nan
+
+
 def t_half_width(values, level: float = 0.95) -> float:
     """Half-width of the Student t confidence interval of the mean (nan below two values)."""
     v = np.asarray(values, dtype=np.float64)
