@@ -23,7 +23,7 @@ from policies.encoder import MessageHead
 from policies.envs import EnvSpec
 from policies.export import git_revision
 from policies.policy import CommPolicy
-from policies.train_config import PRETRAIN_SEED_STRIDE, TrainConfig, validate
+from policies.train_config import TrainConfig, pretrain_seed, validate
 from sim_world.config_io import config_from_dict, config_to_dict
 
 CHECKPOINT_FORMAT = "scalecomm-train/1"
@@ -167,7 +167,7 @@ def run_phase1(state: TrainState, logger) -> None:
     cfg = state.cfg
     objective = cfg.pretrain_objective()
     method, history = pretrain(
-        state.policy, objective, cfg.pretrain, cfg.seed * PRETRAIN_SEED_STRIDE, cfg.progress
+        state.policy, objective, cfg.pretrain, pretrain_seed(cfg.seed), cfg.progress
     )
     predictor = getattr(method, "predictor", None)
     carry_phase1(

@@ -24,8 +24,22 @@ INITS = ("method", "scratch", *SSL_OBJECTIVES)
 others), "scratch", or a Phase I objective run on the env's data before PPO."""
 TRAIN_SEED_STRIDE = 10_000_000
 """Training copies of seed s draw their episodes from seed (s + 1) x stride on, away from the
-evaluation seeds (warehouse 10,000 + e, grids 1,000,003) and from Phase I's (s x 1,000)."""
+evaluation seeds (warehouse 10,000 + e, grids 1,000,003) and from Phase I's
+(:func:`pretrain_seed`)."""
+PRETRAIN_SEED_BASE = 2_000_000
+"""Phase I's data of seed s is collected from world seed ``PRETRAIN_SEED_BASE + s x
+PRETRAIN_SEED_STRIDE`` on: above the table's held-out worlds (10,000 + e), the ship test's
+(20,000 + e) and ``scalecomm ssl``'s data (e and 100,000 + e), below every training copy's.
+(It was ``s x 1,000``: from seed 10 on a warehouse run's Phase I collected on the held-out
+worlds.)"""
 PRETRAIN_SEED_STRIDE = 1_000
+"""World seeds each training seed's Phase I may use (a warehouse collection of ``copies``
+worlds uses ``copies`` x its episodes per world of them)."""
+
+
+def pretrain_seed(seed: int) -> int:
+    """The first world seed of training seed ``seed``'s Phase I data (see PRETRAIN_SEED_BASE)."""
+    return PRETRAIN_SEED_BASE + seed * PRETRAIN_SEED_STRIDE
 
 
 @dataclass

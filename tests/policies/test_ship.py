@@ -96,8 +96,39 @@ def test_bad_input_is_one_line_and_changes_nothing(tmp_path, capsys, setup, mess
     assert not (runs / "ship.json").exists()
 
 
-def test_the_test_worlds_are_disjoint_from_the_tables_and_the_trainings():
+def test_the_warehouse_world_seeds_of_every_use_are_disjoint_for_a_hundred_training_seeds():
+    """The ship test's worlds, the table's held-out worlds, scalecomm ssl's data, each seed's
+    Phase I collection and its training copies: no world seed is used by two of them (a
+    warehouse episode's world is its seed, so an overlap replays a held-out world)."""
+    from policies.data import DataConfig
     from policies.evaluate_policy import EVAL_SEED
-    from policies.train_config import TRAIN_SEED_STRIDE
+    from policies.train_config import (
+        PRETRAIN_SEED_STRIDE,
+        TRAIN_SEED_STRIDE,
+        make_config,
+        pretrain_seed,
+    )
 
-    assert EVAL_SEED + 10_000 <= TEST_SEED < TRAIN_SEED_STRIDE
+    cfg = make_config("warehouse", "scalecomm")
+    ssl = DataConfig()
+    # Phase I: copies x the episodes each copy starts in its steps (one more when one ends)
+    per_copy = cfg.pretrain.steps // cfg.world.episode_steps + 1
+    assert cfg.pretrain.copies * per_copy <= PRETRAIN_SEED_STRIDE
+    run_steps = 200 * cfg.num_envs * cfg.rollout_steps  # a run of 200 iterations: 3 x the table's
+    assert run_steps <= TRAIN_SEED_STRIDE
+    ranges = {
+        "ssl data": (ssl.seed, ssl.seed + ssl.episodes),
+        "ssl held-out": (ssl.eval_seed, ssl.eval_seed + ssl.eval_episodes),
+        "table held-out (up to 10,000 worlds)": (EVAL_SEED, EVAL_SEED + 10_000),
+        "ship test (up to 10,000 worlds)": (TEST_SEED, TEST_SEED + 10_000),
+    }
+    for seed in range(100):
+        ranges[f"phase I {seed}"] = (
+            pretrain_seed(seed),
+            pretrain_seed(seed) + PRETRAIN_SEED_STRIDE,
+        )
+        first = (seed + 1) * TRAIN_SEED_STRIDE
+        ranges[f"training {seed}"] = (first, first + run_steps)
+    spans = sorted((low, high, name) for name, (low, high) in ranges.items())
+    for (_, high, name), (low, _, after) in zip(spans, spans[1:], strict=False):
+        assert high <= low, f"{name} overlaps {after}"
