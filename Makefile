@@ -103,9 +103,14 @@ TABLE_EVAL = --set eval_every=4 --set eval_episodes=20
 # and a run recorded there is not trained again, on this machine or the next.
 TABLES_SMALL = --scenario decentralised --layout small --runs runs/tables_small --records results/tables_small --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
 TABLES_MEDIUM = --scenario decentralised --layout medium --runs runs/tables_medium --records results/tables_medium --iterations 64 --rows $(TABLE_ROWS) $(TABLE_EVAL)
+# Each table's best learned run replaces the shipped policy of its layout only when it beats it
+# on fresh worlds (paired 95 % interval above zero; policies/ship.py). The tables are made
+# from the records (every seed, any machine); the policy files are the runs' on this machine.
 bench-tables: setup
 	$(PY) bench/ppo_table.py $(TABLES_SMALL) --backend ray --train-ssl
+	$(PY) -m policies ship --runs results/tables_small --policies runs/tables_small --scenario decentralised --layout small --write
 	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --backend ray --train-ssl
+	$(PY) -m policies ship --runs results/tables_medium --policies runs/tables_medium --scenario decentralised --layout medium --write
 
 plan-tables: setup
 	$(PY) bench/ppo_table.py $(TABLES_SMALL) --plan

@@ -699,6 +699,11 @@ def ship_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ship") -
 
     parser = OneLineParser(prog=prog, description=ship_main.__doc__)
     parser.add_argument("--runs", required=True, help="the table's runs (with table.json)")
+    parser.add_argument(
+        "--policies", nargs="+", default=[], metavar="ROOT",
+        help="run roots holding the runs' policy.pt (default: --runs; a table of records, "
+        "results/tables_*, has none: name the runs root that trained them)",
+    )  # fmt: skip
     add_world_arguments(parser, steps=300)
     parser.add_argument("--shipped", help="the file to test against (default: the shipped one "
                         "whose layout is the world's)")  # fmt: skip
@@ -711,7 +716,10 @@ def ship_main(argv: Sequence[str] | None = None, prog: str = "scalecomm ship") -
     def body() -> int:
         world = world_config(args.scenario, args.layout, args.steps)
         shipped = Path(args.shipped) if args.shipped else None
-        verdict = ship(Path(args.runs), world, shipped, args.episodes, args.seed, args.write)
+        verdict = ship(
+            Path(args.runs), world, shipped, args.episodes, args.seed, args.write,
+            [Path(root) for root in args.policies],
+        )  # fmt: skip
         print(verdict.line())
         return 0
 

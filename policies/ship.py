@@ -25,6 +25,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -51,6 +52,9 @@ class Candidate:
     """This seed's held-out deliveries in the table."""
     path: str
     """Its policy file."""
+    passed_over: tuple[str, ...] = ()
+    """The row's seeds that scored higher in the table but have no policy file in the roots
+    searched (their runs trained on another machine: a record keeps no policy file)."""
 
 
 @dataclass
@@ -83,12 +87,21 @@ class Verdict:
             f"(seeds {self.first_seed}..{self.first_seed + self.worlds - 1}): "
             f"{self.difference:+.2f} ({self.low:+.2f} .. {self.high:+.2f})"
             + (", written" if self.written else "")
+            + (
+                f" (better seeds without a policy file here: {', '.join(c.passed_over)})"
+                if c.passed_over
+                else ""
+            )
         )
 
 
-def best_candidate(runs: Path) -> Candidate:
-    """The best learned row of ``runs/table.json`` and its best seed (ValueError, one line,
-    when there is no table, no learned row or no policy file)."""
+def best_candidate(runs: Path, policies: Sequence[Path] = ()) -> Candidate:
+    """The best learned row of ``runs/table.json`` and its best seed whose policy file
+    (``<root>/<row>/<seed>/policy.pt``) is in one of ``policies`` (default: ``runs`` itself).
+    A table made from records (``results/tables_*``: no policy files) is shipped with
+    ``policies`` naming the runs root that trained them; a better seed of the row trained
+    elsewhere is passed over and named. ValueError, one line, when there is no table, no
+    learned row or no policy file of the row's seeds."""
     table = runs / "table.json"
     if not table.is_file():
         raise ValueError(
@@ -103,11 +116,22 @@ def best_candidate(runs: Path) -> Candidate:
     if not rows:
         raise ValueError(f"{table} has no learned row with seeds")
     best = max(rows, key=lambda r: r["mean"])
-    seed = max(best["seed_means"], key=best["seed_means"].get)
-    path = runs / best["key"] / seed / "policy.pt"
-    if not path.is_file():
-        raise ValueError(f"{path} not found: the table's best run has no policy file")
-    return Candidate(best["key"], seed, best["mean"], best["seed_means"][seed], str(path))
+    roots = [Path(root) for root in policies] or [runs]
+    passed_over = []
+    for seed in sorted(best["seed_means"], key=best["seed_means"].get, reverse=True):
+        found = [root / best["key"] / seed / "policy.pt" for root in roots]
+        path = next((f for f in found if f.is_file()), None)
+        if path is not None:
+            return Candidate(
+                best["key"], seed, best["mean"], best["seed_means"][seed], str(path),
+                tuple(passed_over),
+            )  # fmt: skip
+        passed_over.append(seed)
+    where = ", ".join(str(root) for root in roots)
+    raise ValueError(
+        f"the table's best row {best['key']} has no policy file of any seed under {where} "
+        "(a record keeps none: pass --policies with the runs root that trained them)"
+    )
 
 
 def compare_with_shipped(
@@ -153,13 +177,14 @@ def ship(
     episodes: int = 20,
     first_seed: int = TEST_SEED,
     write: bool = False,
+    policies: Sequence[Path] = (),
 ) -> Verdict:
-    """Choose, test and (with ``write``, on "ship") replace; the verdict goes to
-    ``runs/ship.json`` too."""
+    """Choose (the policy file from ``policies``, see :func:`best_candidate`), test and (with
+    ``write``, on "ship") replace; the verdict goes to ``runs/ship.json`` too."""
     from policies.export import find_default_policy
     from sim_world import Warehouse
 
-    candidate = best_candidate(runs)
+    candidate = best_candidate(runs, policies)
     if shipped is None:
         shipped = find_default_policy(Warehouse(world).obs_layout, world.layout).path
     verdict = compare_with_shipped(candidate, Path(shipped), world, episodes, first_seed)

@@ -49,6 +49,23 @@ def test_the_best_row_and_its_best_seed_are_the_candidate(tmp_path, untrained):
     assert best.path == str(runs / "dial-gru" / "seed1" / "policy.pt")
 
 
+def test_a_table_of_records_ships_from_the_runs_root_that_has_the_policy_files(tmp_path, untrained):
+    """results/tables_*: the table of every seed, no policy file (records keep none); the
+    policy comes from --policies, and a better seed trained on another machine is named."""
+    runs, records = tmp_path / "runs", tmp_path / "results"
+    _table(runs, {"dial-gru": {"seed0": (21.0, untrained)}, "none": {"seed0": (1.0, untrained)}})
+    _table(records, {"dial-gru": {"seed0": (21.0, untrained), "seed1": (25.0, TRAINED)},
+                     "none": {"seed0": (1.0, untrained)}})  # fmt: skip
+    for policy in records.rglob("policy.pt"):
+        policy.unlink()
+    with pytest.raises(ValueError, match="pass --policies with the runs root"):
+        best_candidate(records)
+    best = best_candidate(records, [runs])
+    assert (best.row, best.seed, best.row_mean) == ("dial-gru", "seed0", 23.0)
+    assert best.path == str(runs / "dial-gru" / "seed0" / "policy.pt")
+    assert best.passed_over == ("seed1",)
+
+
 def test_a_better_candidate_is_shipped_with_its_copies_and_a_worse_one_is_not(
     tmp_path, untrained, capsys
 ):
@@ -78,7 +95,7 @@ def test_a_better_candidate_is_shipped_with_its_copies_and_a_worse_one_is_not(
 @pytest.mark.parametrize(
     "setup, message",
     [("no table", "table.json not found"), ("no learned row", "no learned row"),
-     ("no file", "has no policy file")],
+     ("no file", "has no policy file of any seed")],
 )  # fmt: skip
 def test_bad_input_is_one_line_and_changes_nothing(tmp_path, capsys, setup, message):
     runs = tmp_path / "runs"
