@@ -19,7 +19,7 @@ MSG_FILES := $(wildcard msg_schemas/msg/*.msg) msg_schemas/CMakeLists.txt msg_sc
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
 
-.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables plan-tables bench-shared-queue bench-marl plan-marl soak lint format clean
+.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables plan-tables bench-shared-queue bench-marl plan-marl bench-anchors soak lint format clean
 
 setup: $(STAMP) $(MSG_STAMP) browser
 
@@ -131,6 +131,14 @@ bench-marl: setup
 
 plan-marl: setup
 	$(PY) bench/marl_figure.py --runs runs/figure --records results/figure --plan
+
+# The runs the anchors need beyond the figure (docs/marl.md "Published | ours"): the IC3Net row
+# (dial on each car's own reward) and CommNet's (dial, and none, on the team-mean reward), 5
+# seeds each; then the published | ours table from every record.
+bench-anchors: setup
+	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --envs tj-easy --methods dial --out runs/figure/anchors_dial.png --table runs/figure/anchors_dial.md
+	$(PY) bench/marl_figure.py --backend ray --runs runs/figure_team_reward --records results/figure_team_reward --envs tj-easy --methods dial none --set team_reward=1.0 --out runs/figure_team_reward/figure.png --table runs/figure_team_reward/table.md
+	$(PY) -m policies anchors --runs results/figure results/figure_team_reward --episodes 10000 --out results/anchors.md --plot docs/anchors.png
 
 lint: setup
 	$(PY) -m ruff check .
