@@ -95,6 +95,31 @@ def test_anchors_leave_out_records_without_the_episodes_asked_and_say_so(trained
     assert "| 0 (+1 recorded without 99 episodes) | no run yet |" in table([on_99])
 
 
+def test_the_figure_names_the_code_revisions_when_a_configs_seeds_began_on_several(
+    trained, tmp_path, capsys
+):
+    import shutil
+
+    from policies.cli import figure_main
+
+    dest = tmp_path / "results"
+    assert archive_main(["--runs", str(trained), "--to", str(dest)]) == 0
+    seed0 = dest / "tj-easy" / "dial-gru" / "seed0"
+    argv = ["--runs", str(dest), "--envs", "tj-easy", "--methods", "dial-gru"]
+    assert figure_main([*argv, "--out", str(tmp_path / "one.png")]) == 0
+    assert "code revisions" not in capsys.readouterr().out  # one seed, one revision
+    seed1 = seed0.with_name("seed1")
+    shutil.copytree(seed0, seed1)
+    facts = json.loads((seed1 / ARCHIVE_FILE).read_text())
+    facts["revisions"] = [[0, "0123456789abcdef"]]
+    (seed1 / ARCHIVE_FILE).write_text(json.dumps(facts))
+    assert figure_main([*argv, "--out", str(tmp_path / "two.png")]) == 0
+    out = capsys.readouterr().out
+    assert (
+        "tj-easy/dial-gru: its seeds were begun by 2 code revisions (0123456789ab: seed1; " in out
+    )
+
+
 def test_training_runs_are_left_out_and_records_up_to_date_not_redone(trained, tmp_path):
     training = tmp_path / "runs" / "tj-easy" / "dial-gru" / "seed1"
     _train(training, iterations=1)
