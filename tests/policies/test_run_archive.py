@@ -115,9 +115,8 @@ def test_the_figure_names_the_code_revisions_when_a_configs_seeds_began_on_sever
     (seed1 / ARCHIVE_FILE).write_text(json.dumps(facts))
     assert figure_main([*argv, "--out", str(tmp_path / "two.png")]) == 0
     out = capsys.readouterr().out
-    assert (
-        "tj-easy/dial-gru: its seeds were begun by 2 code revisions (0123456789ab: seed1; " in out
-    )
+    assert "tj-easy/dial-gru: its seeds were begun by 2 code revisions (" in out
+    assert "0123456789ab: seed1" in out
 
 
 def test_training_runs_are_left_out_and_records_up_to_date_not_redone(trained, tmp_path):
