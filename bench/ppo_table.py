@@ -48,7 +48,7 @@ from policies.cli import (  # noqa: E402
     refuse_bad_train_flags,
     returns_code,
 )
-from policies.evaluate_policy import EVAL_ONLY, TABLE_ROWS  # noqa: E402
+from policies.evaluate_policy import EVAL_ONLY, EVAL_SEED, TABLE_ROWS  # noqa: E402
 from policies.grid import (  # noqa: E402
     Task,
     add_grid_arguments,
@@ -60,9 +60,12 @@ from policies.grid import (  # noqa: E402
     run_grid,
 )
 from policies.methods import method_class  # noqa: E402
+from policies.ship import TEST_SEED  # noqa: E402
 from sim_world.arguments import count  # noqa: E402
 
 ROWS = {key: flags for key, (_, flags) in TABLE_ROWS.items() if key not in EVAL_ONLY}
+MAX_EPISODES = TEST_SEED - EVAL_SEED
+"""Held-out worlds a table may play: from EVAL_SEED up to the ship test's first world."""
 """row -> the scalecomm train flags of its runs."""
 
 
@@ -210,6 +213,25 @@ def print_plan(args) -> int:
     return 0
 
 
+def refuse_bad_input(parser, args) -> None:
+    """What would fail once the grid had started, refused first (one ``error:`` line, exit 2):
+    every row's flags, the world and the ``--set``s must make a config, the Phase I sets an
+    SSLConfig, the held-out worlds stay below the ship test's. A row or seed given twice is one
+    run; the masked row brings the scalecomm runs it evaluates."""
+    refuse_bad_grid_arguments(parser, args)
+    if args.episodes > MAX_EPISODES:
+        parser.error(f"--episodes {args.episodes} is more than the {MAX_EPISODES:,} held-out "
+                     "worlds")  # fmt: skip
+    args.seeds = list(dict.fromkeys(args.seeds))
+    if "masked" in args.rows and "scalecomm" not in args.rows:
+        args.rows.append("scalecomm")
+    args.rows = list(dict.fromkeys(r for r in args.rows if r in ROWS))
+    for row in args.rows:
+        flags = [*ROWS[row], *world_flags(args), "--iterations", str(args.iterations)]
+        refuse_bad_train_flags(parser, flags + [f for item in args.set for f in ("--set", item)])
+    refuse_bad_ssl_flags(parser, args.ssl_set)
+
+
 @returns_code
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.splitlines()[0])
@@ -222,7 +244,11 @@ def main(argv=None) -> int:
     parser.add_argument("--rows", nargs="+", default=default, choices=rows)
     parser.add_argument("--seeds", nargs="+", type=count(0), default=[0, 1, 2])
     parser.add_argument("--iterations", type=count(1), default=20)
-    parser.add_argument("--episodes", type=count(1), default=20)
+    parser.add_argument(
+        "--episodes", type=count(1), default=20,
+        help=f"held-out worlds (seeds {EVAL_SEED}.., at most {MAX_EPISODES:,}: the ship test's "
+        "worlds come next)",
+    )  # fmt: skip
     parser.add_argument(
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="TrainConfig override for every run (identical hyperparameters)",
@@ -249,15 +275,7 @@ def main(argv=None) -> int:
     )  # fmt: skip
     add_grid_arguments(parser)
     args = parse(parser, argv)
-    refuse_bad_grid_arguments(parser, args)
-    args.seeds = list(dict.fromkeys(args.seeds))  # a seed given twice is one run
-    if "masked" in args.rows and "scalecomm" not in args.rows:
-        args.rows.append("scalecomm")  # the masked row evaluates the scalecomm runs
-    args.rows = list(dict.fromkeys(r for r in args.rows if r in ROWS))
-    for row in args.rows:  # every row's flags and the world make a config, or nothing starts
-        flags = [*ROWS[row], *world_flags(args), "--iterations", str(args.iterations)]
-        refuse_bad_train_flags(parser, flags + [f for item in args.set for f in ("--set", item)])
-    refuse_bad_ssl_flags(parser, args.ssl_set)
+    refuse_bad_input(parser, args)
     if args.plan:
         return print_plan(args)
     if args.records and Path(args.records).resolve() == Path(args.runs).resolve():

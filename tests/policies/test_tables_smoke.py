@@ -113,7 +113,8 @@ def test_ppo_table_trains_the_rows_and_writes_the_paired_table(tmp_path, capsys)
      (["--scenario", "no-such-world"], "unknown scenario 'no-such-world'"),
      (["--layout", "no-such-layout"], "no-such-layout"),
      (["--ssl-set", "nope=1"], "unknown keys ['nope']"),
-     (["--backend", "serial", "--ray-address", "auto"], "needs --backend ray")],
+     (["--backend", "serial", "--ray-address", "auto"], "needs --backend ray"),
+     (["--episodes", "10001"], "more than the 10,000 held-out worlds")],
 )  # fmt: skip
 def test_the_table_runner_refuses_bad_input_in_one_line_and_starts_nothing(
     tmp_path, capsys, argv, message
