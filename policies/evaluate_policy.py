@@ -29,6 +29,7 @@ from policies.data import world_fingerprint
 from policies.envs import env_spec
 from policies.evaluate import run_episodes as run_learned
 from policies.learning_curves import CONVERGED_GAIN, last_quarter_gain, read_csv
+from policies.run_record import revisions_note
 from policies.runtime import PolicyRuntime
 from sim_world import WarehouseConfig
 from sim_world.evaluate import run_episodes
@@ -488,6 +489,10 @@ def write_table(
     )
     text += "\n" + paired_markdown(ref, learned)
     text += "".join(f"\n{line}\n" for line in mixed_phase1(runs, learned))
+    notes = [revisions_note(f"row `{key}`", [runs / EVAL_ONLY.get(key, key) / name
+                                              for name in entry["seeds"]])
+             for key, entry in learned.items()]  # fmt: skip
+    text += "".join(f"\n- {note}\n" for note in notes if note)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.with_suffix(".md").write_text(text)

@@ -24,6 +24,7 @@ import numpy as np
 from policies.benchmarks import FIGURE_ENVS, FINAL_EVALS, PAPER, label
 from policies.learning_curves import read_csv
 from policies.methods import FIGURE_METHODS
+from policies.run_record import revisions_note
 from sim_world.marl import benchmark
 from sim_world.stats import mean_ci, pooled_sd, seeds_to_separate
 
@@ -294,28 +295,9 @@ def table(runs: dict, envs=FIGURE_ENVS, worth: bool = False) -> str:
                 + (f" {worth_cell(runs[env][method], env)} |" if worth else "")
             )
     notes = [seeds_needed_note(env, runs[env]) for env in envs if env in runs]
-    notes += [revisions_note(env, method, runs[env][method]) for env in envs if env in runs
-              for method in runs[env]]  # fmt: skip
+    notes += [revisions_note(f"{env}/{method}", [h.path for h in runs[env][method] if h.path])
+              for env in envs if env in runs for method in runs[env]]  # fmt: skip
     return "\n".join(lines) + "\n" + "".join(f"\n- {n}" for n in notes if n) + "\n"
-
-
-def revisions_note(env: str, method: str, histories: list) -> str:
-    """Which code revisions began this config's recorded seeds, when more than one did (a
-    figure grows seed by seed across sessions; the reader should see when its seeds' code
-    differs); '' when one revision began them all, or no seed is a record."""
-    from policies.run_record import ARCHIVE_FILE
-
-    began: dict[str, list[str]] = {}
-    for history in histories:
-        record = Path(history.path or "") / ARCHIVE_FILE
-        if history.path is None or not record.is_file():
-            continue
-        revisions = json.loads(record.read_text()).get("revisions") or [[0, "unknown"]]
-        began.setdefault(str(revisions[0][1])[:12], []).append(Path(history.path).name)
-    if len(began) < 2:
-        return ""
-    parts = "; ".join(f"{rev}: {', '.join(seeds)}" for rev, seeds in sorted(began.items()))
-    return f"{env}/{method}: its seeds were begun by {len(began)} code revisions ({parts})"
 
 
 SEPARATE = 0.10

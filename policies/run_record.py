@@ -51,3 +51,21 @@ def run_cpu_seconds(folder: Path) -> tuple[float, bool]:
     cpu = [row.get("time/cpu_s", float("nan")) for row in read_csv(Path(folder) / "progress.csv")]
     counted = [c for c in cpu if c == c]  # NaN: a step from before the column
     return float(sum(counted)), len(counted) == len(cpu)
+
+
+def revisions_note(name: str, folders) -> str:
+    """Which code revisions began the records among ``folders`` (each record's first entry in
+    ``archive.json`` "revisions"), when more than one did: a figure or table grows seed by seed
+    across sessions, and its reader should see where the seeds' code differs. '' when one
+    revision began them all, or no folder is a record."""
+    began: dict[str, list[str]] = {}
+    for folder in folders:
+        record = Path(folder) / ARCHIVE_FILE
+        if not record.is_file():
+            continue
+        revisions = json.loads(record.read_text()).get("revisions") or [[0, "unknown"]]
+        began.setdefault(str(revisions[0][1])[:12], []).append(Path(folder).name)
+    if len(began) < 2:
+        return ""
+    parts = "; ".join(f"{rev}: {', '.join(seeds)}" for rev, seeds in sorted(began.items()))
+    return f"{name}: its seeds were begun by {len(began)} code revisions ({parts})"

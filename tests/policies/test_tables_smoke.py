@@ -164,6 +164,14 @@ def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys)
     table = json.loads((records / "table.json").read_text())
     assert sorted(table["iterations"]["none"]) == ["seed0", "seed1"]
     assert "began from different Phase I" not in (records / "table.md").read_text()
+    assert "code revisions" not in (records / "table.md").read_text()
+    # seed 1 as if another code revision had begun it: the table made again says so
+    facts = json.loads((records / "none" / "seed1" / "archive.json").read_text())
+    facts["revisions"] = [[0, "0123456789abcdef"]]
+    (records / "none" / "seed1" / "archive.json").write_text(json.dumps(facts))
+    assert call(tmp_path / "machine_c", ["0", "1"]) == 0
+    assert "row `none`: its seeds were begun by 2 code revisions (" in (
+        records / "table.md").read_text()  # fmt: skip
     assert _bench("ppo_table").main(["--runs", str(records), "--records", str(records)]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
 
