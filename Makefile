@@ -133,12 +133,14 @@ plan-marl: setup
 	$(PY) bench/marl_figure.py --runs runs/figure --records results/figure --plan
 
 # The runs the anchors need beyond the figure (docs/marl.md "Published | ours"): the IC3Net row
-# (dial on each car's own reward) and CommNet's (dial, and none, on the team-mean reward), 5
-# seeds each; then the published | ours table from every record.
+# (dial on each car's own reward) and CommNet's (dial, and none, on the team-mean reward), and
+# the IC3Net row again at 4x the budget (policies.benchmarks.LONG_ITERATIONS), 5 seeds each;
+# then the published | ours table from every record.
 bench-anchors: setup
 	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --envs tj-easy --methods dial --out runs/figure/anchors_dial.png --table runs/figure/anchors_dial.md
 	$(PY) bench/marl_figure.py --backend ray --runs runs/figure_team_reward --records results/figure_team_reward --envs tj-easy --methods dial none --set team_reward=1.0 --out runs/figure_team_reward/figure.png --table runs/figure_team_reward/table.md
-	$(PY) -m policies anchors --runs results/figure results/figure_team_reward --episodes 10000 --out results/anchors.md --plot docs/anchors.png
+	$(PY) bench/marl_figure.py --backend ray --runs runs/figure_tj_long --records results/figure_tj_long --envs tj-easy --methods dial --iterations 6000 --out runs/figure_tj_long/figure.png --table runs/figure_tj_long/table.md
+	$(PY) -m policies anchors --runs results/figure results/figure_team_reward results/figure_tj_long --episodes 10000 --out results/anchors.md --plot docs/anchors.png
 
 lint: setup
 	$(PY) -m ruff check .

@@ -24,7 +24,7 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from policies.benchmarks import FIGURE_ENVS, ITERATIONS, MEMORY, PAPER, label
+from policies.benchmarks import FIGURE_ENVS, ITERATIONS, LONG_ITERATIONS, MEMORY, PAPER, label
 from policies.figure import RunHistory, checkpoint_score, final_scores, run_history
 from sim_world.marl import benchmark
 from sim_world.stats import mean_ci
@@ -55,6 +55,10 @@ class Anchor:
     """The issue's target for our row: ("within", d) of ``value``, or ("at least", v)."""
     note: str = ""
     """What differs from the source's set-up, or why the row cannot be matched."""
+    iterations: int | None = None
+    """The learning steps the matching runs must have; None: the figure's budget
+    (:data:`policies.benchmarks.ITERATIONS`). A longer budget is a row of its own, so runs of
+    two budgets never share a mean."""
 
 
 def _approximate(text: str) -> float | None:
@@ -85,6 +89,10 @@ ANCHORS: tuple[Anchor, ...] = (
            "93.0 ± 3.7", 93.0, "dial", PER_CAR, ("at least", 80.0),
            "JaxMARL's re-run: 86.6 ± 5.9. Ours has no communication gate: the same DIAL "
            "channel on each car's own reward"),
+    Anchor("tj-easy", "IC3Net (gated channel, each car's own reward)", "IC3Net, Table 2",
+           "93.0 ± 3.7", 93.0, "dial", PER_CAR, ("at least", 80.0),
+           "the row above at 4x the figure's budget (IC3Net's own is 26x): does the channel "
+           "leave its plateau given longer?", iterations=LONG_ITERATIONS["tj-easy"]),
     Anchor("find-goal", "no-comm", "AEComm, Figure 3 (FindGoal)", "~ 160", 160.0, "none",
            note="read off the curve at 300,000 A3C updates (about 6 M env steps), +- 5 steps; its "
            "10-seed 95 % band spans about 40-250; 100 episodes per seed; the paper prints no "
@@ -110,9 +118,10 @@ ANCHORS: tuple[Anchor, ...] = (
 """Every number the figure's benchmarks can be set against (facts: shared BENCHMARK_FACTS.md)."""
 
 
-def protocol(env: str) -> tuple[tuple[str, object], ...]:
-    """What every anchor's runs must have: the sources' budget and the figure's memory."""
-    return (("iterations", ITERATIONS[env]), ("policy.memory", MEMORY))
+def protocol(env: str, iterations: int | None = None) -> tuple[tuple[str, object], ...]:
+    """What every anchor's runs must have: the sources' budget (or the anchor's own
+    ``iterations``) and the figure's memory."""
+    return (("iterations", iterations or ITERATIONS[env]), ("policy.memory", MEMORY))
 
 
 def _lookup(config: dict, dotted: str):
@@ -188,7 +197,7 @@ def reproductions(roots, anchors=ANCHORS, episodes: int | None = None) -> list[R
     for anchor in sorted(anchors, key=lambda a: order.get(a.env, len(order))):
         found = Reproduction(anchor, episodes=episodes)
         if anchor.method is not None:
-            wanted = protocol(anchor.env) + anchor.settings
+            wanted = protocol(anchor.env, anchor.iterations) + anchor.settings
             for root in roots:
                 folder = Path(root) / anchor.env / f"{anchor.method}-{MEMORY}"
                 for csv_path in sorted(folder.glob("seed*/progress.csv")):
@@ -275,7 +284,10 @@ def table(found: list[Reproduction]) -> str:
         if a.method is None:
             runs, seeds, ours, diff, goal = "not reproducible here", "", "", "", ""
         else:
-            settings = ", ".join(f"{k}={v}" for k, v in a.settings)
+            settings = ", ".join(
+                [f"{k}={v}" for k, v in a.settings]
+                + ([f"{a.iterations:,} learning steps"] if a.iterations else [])
+            )
             runs = f"{a.method}-{MEMORY}" + (f" ({settings})" if settings else "")
             scores = rep.scores
             seeds = str(len(scores)) + (
@@ -334,7 +346,11 @@ def plot(found: list[Reproduction], path: str | Path) -> Path:
                 axis.plot(scores, [y - 0.15] * len(scores), "x", color="tab:blue", alpha=0.5,
                           label="ours, each seed")  # fmt: skip
         axis.set_ylim(-0.6, len(rows) - 0.4)
-        names = [f"{r.anchor.row.split(' (')[0]} [{r.anchor.source.split(',')[0]}]" for r in rows]
+        names = [
+            f"{r.anchor.row.split(' (')[0]} [{r.anchor.source.split(',')[0]}]"
+            + (f" {r.anchor.iterations:,} steps" if r.anchor.iterations else "")
+            for r in rows
+        ]
         axis.set_yticks(range(len(rows)), names)
         axis.set_xlabel(benchmark(env).label)
         axis.set_title(env)

@@ -27,10 +27,16 @@ ENV_STEPS_PER_ITERATION = 4_096
 BUDGET_ENV_STEPS = {"tj-easy": 6_144_000, "pp-7x7": 6_144_000, "find-goal": 6_144_000}
 """Env steps per run: AEComm's Find-Goal budget (300,000 A3C updates of up to 20 steps, about
 6 M) rounded up to whole learning steps, for every panel. Traffic-Junction gets the same order:
-IC3Net's 160 M (2,000 epochs x 10 updates x 8,000 steps) are 26 times that, and 6 M is already
-about 2 CPU hours a recurrent run here."""
+IC3Net's 160 M (2,000 epochs x 10 updates x 8,000 steps) are 26 times that; 6 M cost a recurrent
+`dial` run here 1,650 CPU-s (results/figure)."""
 ITERATIONS = {env: -(-steps // ENV_STEPS_PER_ITERATION) for env, steps in BUDGET_ENV_STEPS.items()}
 """Learning steps per run (1,500 each)."""
+LONG_ITERATIONS = {"tj-easy": 4 * ITERATIONS["tj-easy"]}
+"""The longer budget a Traffic-Junction anchor is also run at (6,000 learning steps, 24.6 M env
+steps, about 2 CPU hours a recurrent `dial` run here): the issue lets a communicating method
+train that long to leave all-gas, and at the figure's budget `dial`'s success was still flat at
+about 51 % with the learning rate annealed to 0 (docs/marl.md). Its own anchor row, never mixed
+into the figure's."""
 EVAL_EVERY = {"tj-easy": 25, "pp-7x7": 50, "find-goal": 50}
 """Learning steps between evaluations (each of 1,000 held-out episodes)."""
 FINAL_EVALS = 3

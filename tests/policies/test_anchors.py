@@ -10,7 +10,7 @@ import numpy as np
 import yaml
 
 from policies.anchors import ANCHORS, matches, reproductions, scoring, table
-from policies.benchmarks import ITERATIONS
+from policies.benchmarks import ITERATIONS, LONG_ITERATIONS
 from policies.cli import anchors_main
 from policies.envs import env_spec
 from policies.evaluate import EVAL_SEEDS, rule_episodes
@@ -48,6 +48,8 @@ def test_a_run_counts_for_an_anchor_only_with_its_settings_budget_and_memory(tmp
     _run(team, "dial", 3, [0.99] * 3, team_reward=1.0, iterations=300, last=300)  # former budget
     _run(team, "none", 0, [0.26] * 3, team_reward=1.0)  # the team-reward control: no anchor's
     _run(per_car, "dial", 0, [0.26] * 3)
+    long = LONG_ITERATIONS["tj-easy"]
+    _run(per_car, "dial", 1, [0.60] * 3, iterations=long, last=long)  # the longer budget's row
     _run(per_car, "none", 0, [0.20, 0.26, 0.26])
     _run(per_car, "none", 1, [0.28] * 3, memory="none")  # feed-forward: not the sources' model
     text = table(reproductions([team, per_car]))
@@ -65,6 +67,12 @@ def test_a_run_counts_for_an_anchor_only_with_its_settings_budget_and_memory(tmp
     ic3net = _row(text, "IC3Net (gated")
     assert ic3net[5] == "1" and ic3net[6] == "26.0 (one seed) [26.0]"
     assert ic3net[9] == ">= 80: not met"
+    longer = _row(
+        text,
+        "IC3Net (gated channel, each car's own reward) | IC3Net, Table 2 | 93.0 ± 3.7 | "
+        f"dial-gru (team_reward=0.0, {long:,} learning steps)",
+    )
+    assert longer[5] == "1" and longer[6] == "60.0 (one seed) [60.0]"  # its own mean, not mixed
     ic = _row(text, "IC (independent")
     assert ic[5] == "1" and ic[6].startswith("24.0 (one seed)")  # the mean of the last three
     assert ic[7] == "-6.2" and ic[9] == "within 3 of 30.2: not met"
