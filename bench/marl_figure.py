@@ -16,8 +16,9 @@ matrix resumes across sessions where it stopped; a failed run is retried once, t
 without stopping the others. Seeds are the outer loop, so a matrix cut short still has every
 method at the same number of seeds. Wall and CPU time per run go to ``runs/marl/timing.csv``;
 each call prints the CPU hours the figure has cost so far. With ``--records results/NAME``
-every finished run is also recorded there (:mod:`policies.run_archive`, in git: the machines
-are replaced between sessions and ``runs/`` goes with them), runs recorded there with the same
+every run is also recorded there as it finishes (:mod:`policies.run_archive`, in git: the
+machines are replaced between sessions and ``runs/`` goes with them; a call cut short keeps the
+runs it finished), runs recorded there with the same
 budget and ``--set``s are not trained again, and the figure is drawn from the records. Bad
 arguments (an unknown env or
 method, a budget below 1): one ``error:`` line, exit 2, nothing started. ``--plan`` trains
@@ -46,6 +47,7 @@ from policies.cli import (  # noqa: E402
 from policies.cost import plan, plan_table, spent_line  # noqa: E402
 from policies.grid import (  # noqa: E402
     RESULT_FILE,
+    OnDone,
     Task,
     add_grid_arguments,
     cpu_hours,
@@ -93,6 +95,21 @@ def grid_tasks(
         key, log = f"{env}/{method}{suffix}/seed{seed}", str(out / "log.txt")
         tasks.append(Task(key, "policies.cli:timed_command", {"argv": argv}, str(out), log=log))
     return tasks
+
+
+def record_as_it_ends(runs: Path, records: Path | None, episodes: int) -> OnDone:
+    """The grid's ``on_done``: each run as it ends, its time in ``<runs>/timing.csv`` and,
+    with ``records``, its record (scored on ``episodes`` held-out episodes first), so a figure
+    cut short keeps every run it finished, whichever machine resumes it."""
+    from policies.run_archive import archive_one
+
+    def ended(task, outcome) -> None:
+        record_timing(runs / "timing.csv", [task], {task.key: outcome})
+        if records is not None and outcome.ok:
+            item = archive_one(runs, records, task.out, [episodes])
+            print(f"{item.run}: {item.why}" + (f" -> {item.record}" if item.record else ""))
+
+    return ended
 
 
 @returns_code
@@ -169,12 +186,11 @@ def main(argv=None) -> int:
         return 0
     for line in resume_notes([(t.key, t.out) for t in tasks]):
         print(line, file=sys.stderr)
-    outcomes = run_grid(
-        tasks, args.backend, args.ray_address, threads,
-        progress=not args.no_progress, desc="marl figure runs",
-    )  # fmt: skip
     timing = runs / "timing.csv"
-    record_timing(timing, tasks, outcomes)
+    outcomes = run_grid(
+        tasks, args.backend, args.ray_address, threads, progress=not args.no_progress,
+        desc="marl figure runs", on_done=record_as_it_ends(runs, records, args.record_episodes),
+    )  # fmt: skip
     hours, trained = cpu_hours(timing)
     print(f"figure: {trained} runs trained, {hours:.2f} CPU hours in all ({timing})")
     print(spent_line(runs))

@@ -24,8 +24,9 @@ trained, ``--set eval_every=4 --set eval_episodes=20``; else their training epis
 over seeds, "not flat" when a seed gained 1 % or more.
 
 With ``--records results/NAME`` (in git: the machines are replaced between sessions and
-``runs/`` goes with them) every run finished is recorded there after its held-out evaluation
-(:mod:`policies.run_archive`), runs recorded there with the same ``--iterations`` and
+``runs/`` goes with them) every run is recorded there as it finishes, after its held-out
+evaluation (:mod:`policies.run_archive`; a table cut short by the end of a session keeps the runs
+it finished, whichever machine resumes it), runs recorded there with the same ``--iterations`` and
 ``--set``s are neither trained again nor priced, Phase I is trained only for rows that still
 train, and the table is made from the records too (``<records>/table``).
 
@@ -50,6 +51,7 @@ from policies.cli import (  # noqa: E402
 )
 from policies.evaluate_policy import EVAL_ONLY, EVAL_SEED, TABLE_ROWS  # noqa: E402
 from policies.grid import (  # noqa: E402
+    OnDone,
     Task,
     add_grid_arguments,
     cpu_hours,
@@ -161,9 +163,34 @@ def ensure_ssl(args, rows) -> None:
         sys.exit("error: Phase I training failed:\n" + "\n".join(failed))
 
 
-def run_commands(commands: list[list[str]], args, desc: str) -> list[str]:
+def record_as_it_ends(args) -> OnDone:
+    """The PPO grid's ``on_done`` with ``--records``: a run that ended is evaluated on the
+    table's held-out worlds (cached in its folder, as the table would) and recorded, so a table
+    cut short keeps every run it finished; the table made at the end evaluates the rest."""
+    from policies.cli import world_overrides
+    from policies.evaluate_policy import held_out_kpis
+    from policies.run_archive import archive_one
+    from sim_world.config import WarehouseConfig
+
+    def ended(task, outcome) -> None:
+        if not outcome.ok or args.no_eval:
+            return
+        run = Path(task.key)
+        world = WarehouseConfig.from_dict(world_overrides(args))
+        # the table's own rows of this run: its KPIs, and every peer masked for the row
+        # (EVAL_ONLY) the table evaluates that way
+        for masked in (False, *(True for row in EVAL_ONLY.values() if row == run.parent.name)):
+            held_out_kpis(run, world, args.episodes, EVAL_SEED, sample=False, masked=masked)
+        item = archive_one(args.runs, args.records, run)
+        print(f"{item.run}: {item.why}" + (f" -> {item.record}" if item.record else ""))
+
+    return ended
+
+
+def run_commands(commands: list[list[str]], args, desc: str, on_done=None) -> list[str]:
     """Run learning commands as one grid (see :mod:`policies.grid`); the failures, one line each.
-    Each run's output goes to ``log.txt`` in its folder."""
+    Each run's output goes to ``log.txt`` in its folder; each run's time is logged as it ends,
+    then ``on_done(task, outcome)`` is called."""
     tasks = []
     for cmd in commands:
         out = cmd[cmd.index("--out") + 1]
@@ -174,9 +201,15 @@ def run_commands(commands: list[list[str]], args, desc: str) -> list[str]:
         print(line, file=sys.stderr)
     for task in tasks:
         print("+ scalecomm", " ".join(task.kwargs["argv"]), flush=True)
-    outcomes = run_grid(tasks, args.backend, args.ray_address, threads_per_run(args), desc=desc)
     timing = Path(args.runs) / "timing.csv"
-    record_timing(timing, tasks, outcomes)
+
+    def ended(task, outcome) -> None:
+        record_timing(timing, [task], {task.key: outcome})
+        if on_done is not None:
+            on_done(task, outcome)
+
+    outcomes = run_grid(tasks, args.backend, args.ray_address, threads_per_run(args), desc=desc,
+                        on_done=ended)  # fmt: skip
     hours, trained = cpu_hours(timing)
     print(f"table: {trained} runs trained, {hours:.2f} CPU hours in all ({timing})", flush=True)
     from policies.cost import spent_line
@@ -284,7 +317,8 @@ def main(argv=None) -> int:
     planned = [(row, c) for seed in args.seeds for row in args.rows
                if (c := run_command(row, seed, args))]  # fmt: skip
     ensure_ssl(args, [row for row, c in planned if "--resume" not in c])  # new runs only
-    for line in run_commands([c for _, c in planned], args, "ppo runs"):
+    recording = record_as_it_ends(args) if args.records else None
+    for line in run_commands([c for _, c in planned], args, "ppo runs", recording):
         print(line, file=sys.stderr)
     if args.no_eval:
         return 0
@@ -298,7 +332,7 @@ def main(argv=None) -> int:
         return code
     from policies.run_archive import archive
 
-    for item in archive(args.runs, args.records):
+    for item in archive(args.runs, args.records) if Path(args.runs).is_dir() else ():
         print(f"{item.run}: {item.why}" + (f" -> {item.record}" if item.record else ""))
     return eval_main(
         ["--runs", args.records, *evaluate, "--out", str(Path(args.records) / "table")]

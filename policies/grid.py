@@ -20,6 +20,9 @@ be read afterwards.
 A task whose folder holds ``grid_result.json`` (written when it succeeded) is finished: a resumed
 grid skips it and returns the stored result. A task that raises is retried ``retries`` times, then
 reported (``Outcome.error``) without stopping the others. One progress bar covers the grid.
+``on_done(task, outcome)``, when given, is called in this process as each task ends (not for
+the finished ones skipped): a caller records each run while the grid goes on, so a grid cut
+short (the end of a session, a machine replaced) keeps what it finished.
 
 Runs are deterministic given their seeds and thread count, so a grid gives the same results
 whichever backend ran it (tested on a tiny grid, serial against local Ray).
@@ -31,8 +34,9 @@ import contextlib
 import importlib
 import json
 import os
+import sys
 import traceback
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -145,7 +149,23 @@ def connect_ray(address: str | None) -> None:
              configure_logging=False)  # fmt: skip
 
 
-def _run_serial(tasks, threads, retries, bar) -> dict[str, Outcome]:
+OnDone = Callable[[Task, "Outcome"], None]
+"""What a grid's caller does with each task as it ends (:func:`run_grid`)."""
+
+
+def _ended(on_done: OnDone | None, task: Task, outcome: Outcome) -> None:
+    """Hand an ended task to the caller; a callback that fails is reported in one line and
+    the grid goes on (its caller records the whole grid again when it ends)."""
+    if on_done is None:
+        return
+    try:
+        on_done(task, outcome)
+    except Exception as err:
+        print(f"{task.key}: ended, but its caller's step after it failed: {_last_line(err)}",
+              file=sys.stderr)  # fmt: skip
+
+
+def _run_serial(tasks, threads, retries, bar, on_done=None) -> dict[str, Outcome]:
     out = {}
     for task in tasks:
         for attempt in range(retries + 1):
@@ -155,11 +175,12 @@ def _run_serial(tasks, threads, retries, bar) -> dict[str, Outcome]:
             except Exception as err:  # a run's own failure: retried, then reported
                 if attempt == retries:
                     out[task.key] = Outcome(task.key, error=_failure(task, err))
+        _ended(on_done, task, out[task.key])
         bar.update(1)
     return out
 
 
-def _run_ray(tasks, threads, retries, bar, address) -> dict[str, Outcome]:
+def _run_ray(tasks, threads, retries, bar, address, on_done=None) -> dict[str, Outcome]:
     import ray
 
     connect_ray(address)
@@ -175,6 +196,7 @@ def _run_ray(tasks, threads, retries, bar, address) -> dict[str, Outcome]:
         except Exception as err:  # the task failed after its retries
             cause = getattr(err, "cause", None) or err
             out[task.key] = Outcome(task.key, error=_failure(task, cause))
+        _ended(on_done, task, out[task.key])
         bar.update(1)
     return out
 
@@ -187,8 +209,10 @@ def run_grid(
     retries: int = 1,
     progress: bool = True,
     desc: str = "grid",
+    on_done: OnDone | None = None,
 ) -> dict[str, Outcome]:
-    """Run every unfinished task; returns key -> :class:`Outcome` for all of them, in order."""
+    """Run every unfinished task; returns key -> :class:`Outcome` for all of them, in order.
+    ``on_done(task, outcome)``: called here as each task that ran ends."""
     from tqdm import tqdm
 
     if backend not in BACKENDS:
@@ -208,9 +232,9 @@ def run_grid(
     bar = tqdm(total=len(tasks), initial=len(outcomes), desc=desc, unit="run",
                disable=not progress)  # fmt: skip
     if backend == "serial":
-        outcomes.update(_run_serial(todo, threads, retries, bar))
+        outcomes.update(_run_serial(todo, threads, retries, bar, on_done))
     elif todo:
-        outcomes.update(_run_ray(todo, threads, retries, bar, address))
+        outcomes.update(_run_ray(todo, threads, retries, bar, address, on_done))
     bar.close()
     return {key: outcomes[key] for key in keys}
 

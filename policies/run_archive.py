@@ -189,21 +189,36 @@ def _copy_root_file(path: Path, kept: Path) -> None:
     kept.write_text("\n".join(rows) + "\n")
 
 
-def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = None
-            ) -> list[Archived]:  # fmt: skip
-    """Record every finished run under ``root`` in ``dest`` (same relative paths)."""
+def _roots(root: str | Path, dest: str | Path) -> tuple[Path, Path]:
+    """``root`` and ``dest`` checked, with the root's small files copied into ``dest``."""
     root, dest = Path(root), Path(dest)
     if not root.is_dir():
         raise ValueError(f"no run directory {root}")
     if dest.resolve() == root.resolve():
         raise ValueError("--to must not be the runs' own root")
-    out = []
     for path in sorted(root.iterdir()):
         if path.suffix in ROOT_FILES and path.is_file() and path.stat().st_size <= ROOT_FILE_BYTES:
             dest.mkdir(parents=True, exist_ok=True)
             _copy_root_file(path, dest / path.name)
-    for run in run_folders(root):
-        record = dest / run.relative_to(root)
-        why = archive_run(run, record, list(episodes or []))
-        out.append(Archived(run, record if why in ("archived", "up to date") else None, why))
-    return out
+    return root, dest
+
+
+def _archived(run: Path, root: Path, dest: Path, episodes: list[int] | None) -> Archived:
+    record = dest / run.relative_to(root)
+    why = archive_run(run, record, list(episodes or []))
+    return Archived(run, record if why in ("archived", "up to date") else None, why)
+
+
+def archive(root: str | Path, dest: str | Path, episodes: list[int] | None = None
+            ) -> list[Archived]:  # fmt: skip
+    """Record every finished run under ``root`` in ``dest`` (same relative paths)."""
+    root, dest = _roots(root, dest)
+    return [_archived(run, root, dest, episodes) for run in run_folders(root)]
+
+
+def archive_one(root: str | Path, dest: str | Path, run: str | Path,
+                episodes: list[int] | None = None) -> Archived:  # fmt: skip
+    """Record the run ``run`` (a folder under ``root``) in ``dest`` as :func:`archive` would,
+    with the root's small files: what a grid calls as each run ends."""
+    root, dest = _roots(root, dest)
+    return _archived(Path(run), root, dest, episodes)

@@ -40,14 +40,22 @@ def _flaky_grid(tmp_path):
 
 def _check_retries_and_resume(tmp_path, backend):
     grid = _flaky_grid(tmp_path)
-    out = run_grid(grid, backend=backend, progress=False)
+    ended = []
+
+    def note(task, outcome):
+        ended.append((task.key, outcome.ok))
+
+    out = run_grid(grid, backend=backend, progress=False, on_done=note)
+    assert sorted(ended) == [("broken", False), ("once", True), ("steady", True)]  # each, once
     assert out["steady"].ok and out["once"].result == "once ok after 2 calls"
     assert not out["broken"].ok and "broken failed on call 2" in out["broken"].error
     assert str(tmp_path / "broken" / "log.txt") in out["broken"].error  # where to read why
     log = (tmp_path / "broken" / "log.txt").read_text()
     assert "broken: call 1" in log and "broken: call 2" in log and "Traceback" in log
     assert (tmp_path / "once" / RESULT_FILE).is_file()
-    again = run_grid(grid, backend=backend, progress=False)  # a resumed grid
+    ended.clear()
+    again = run_grid(grid, backend=backend, progress=False, on_done=note)  # a resumed grid
+    assert ended == [("broken", False)]  # the finished runs skipped are not handed on again
     assert again["once"].skipped and again["once"].result == "once ok after 2 calls"
     assert not again["broken"].skipped and not again["broken"].ok
     assert (tmp_path / "steady.calls").read_text() == "1"  # a finished run is not run again
@@ -55,6 +63,24 @@ def _check_retries_and_resume(tmp_path, backend):
 
 def test_retries_once_reports_failures_and_skips_finished_runs(tmp_path):
     _check_retries_and_resume(tmp_path, "serial")
+
+
+def test_each_run_is_handed_to_its_caller_as_it_ends_and_a_failing_callback_stops_nothing(
+    tmp_path, capsys
+):
+    seen = []
+
+    def ended(task, outcome):
+        # "steady" ends before "once" begins: its caller can record it before the grid goes on
+        seen.append((task.key, (tmp_path / "once.calls").exists()))
+        if task.key == "once":
+            raise OSError("disk full")
+
+    out = run_grid(_flaky_grid(tmp_path), backend="serial", progress=False, on_done=ended)
+    assert seen == [("steady", False), ("once", True), ("broken", True)]
+    assert out["broken"].error and (tmp_path / "broken.calls").read_text() == "2"  # went on
+    err = capsys.readouterr().err
+    assert "once: ended, but its caller's step after it failed: OSError: disk full" in err
 
 
 def test_on_ray_too_a_run_is_retried_once_reported_and_not_run_again(tmp_path, local_ray):

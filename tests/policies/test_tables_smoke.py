@@ -176,6 +176,21 @@ def test_ppo_table_records_runs_and_another_machine_adds_seeds(tmp_path, capsys)
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
 
 
+def test_a_table_cut_short_keeps_the_records_of_the_runs_it_finished(tmp_path, monkeypatch):
+    from tests.policies.test_train_cli import SessionEnded, cut_after_first_run
+
+    records = tmp_path / "results"
+    cut_after_first_run(monkeypatch, records / "none" / "seed0")
+    argv = ["--scenario", "decentralised", "--runs", str(tmp_path / "runs"), "--records",
+            str(records), "--rows", "none", "--seeds", "0", "1", "--iterations", "1",
+            "--episodes", "2", "--steps", "16", "--backend", "serial"]  # fmt: skip
+    with pytest.raises(SessionEnded):
+        _bench("ppo_table").main([*argv, *(f for i in TINY_PPO for f in ("--set", i))])
+    kpis = json.loads((records / "none" / "seed0" / "held_out_kpis.json").read_text())
+    assert [len(worlds) for worlds in kpis["kpis"].values()] == [2]  # the table's 2 worlds
+    assert not (records / "none" / "seed1").exists() and not (records / "table.md").exists()
+
+
 def test_a_row_whose_seeds_began_from_different_phase_i_weights_is_flagged(tmp_path):
     from policies.evaluate_policy import mixed_phase1
     from policies.run_record import ARCHIVE_FILE

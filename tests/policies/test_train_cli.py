@@ -268,6 +268,46 @@ def test_the_figure_runner_records_finished_runs_and_another_machine_skips_them(
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
 
 
+class SessionEnded(BaseException):
+    """Stands for the end of a session: not an Exception, so the grid does not retry it."""
+
+
+def cut_after_first_run(monkeypatch, first_record: Path) -> None:
+    """The grid's runs (policies.cli.timed_command) end the session as the second begins,
+    which checks that the first was recorded by then."""
+    import policies.cli
+
+    real, begun = policies.cli.timed_command, []
+
+    def timed(argv):
+        begun.append(argv)
+        if len(begun) == 2:
+            assert (first_record / "archive.json").is_file(), "not recorded as it ended"
+            raise SessionEnded
+        return real(argv)
+
+    monkeypatch.setattr(policies.cli, "timed_command", timed)
+
+
+def test_a_figure_cut_short_keeps_the_records_of_the_runs_it_finished(tmp_path, monkeypatch):
+    figure = _figure_module()
+    records = tmp_path / "results"
+    cut_after_first_run(monkeypatch, records / "tj-easy" / "none" / "seed0")
+    argv = ["--runs", str(tmp_path / "runs"), "--records", str(records), "--envs", "tj-easy"]
+    argv += ["--methods", "none", "--seeds", "0", "1", "--iterations", "2", "--no-progress"]
+    argv += ["--out", str(tmp_path / "fig.png"), "--table", str(tmp_path / "table.md")]
+    argv += ["--backend", "serial", "--recurrent", "none", "--record-episodes", "5"]
+    argv += [x for s in (a for a in TINY if "=" in a) for x in ("--set", s)]
+    with pytest.raises(SessionEnded):
+        figure.main(argv)
+    record = records / "tj-easy" / "none" / "seed0"
+    assert "5/read" in (record / "final_eval.json").read_text()  # scored before it was recorded
+    assert [r["run"] for r in csv.DictReader(open(records / "timing.csv"))] == [
+        "tj-easy/none/seed0"
+    ]  # its time too, in the runs' log and the records' copy
+    assert not (records / "tj-easy" / "none" / "seed1").exists()
+
+
 def test_a_figure_run_cut_short_resumes_to_its_budget_and_says_when_other_code_began_it(
     tmp_path, capsys
 ):
