@@ -631,7 +631,8 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
     parser.add_argument("--envs", nargs="+", default=list(FIGURE_ENVS), metavar="ENV",
                         help="panels (default: the figure's)")  # fmt: skip
     parser.add_argument("--methods", nargs="+", metavar="METHOD",
-                        help="run folders to draw (default: the figure's six methods)")  # fmt: skip
+                        help="run folders to draw (default: the figure's six methods' folders, "
+                        "M, M-gru or M-lstm)")  # fmt: skip
     parser.add_argument(
         "--message-worth", action="store_true",
         help="also evaluate each run's final policy with every peer masked: what its messages "
@@ -640,9 +641,7 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
     args = parse(parser, argv)
 
     def body() -> int:
-        from policies.methods import FIGURE_METHODS
-
-        runs = load_runs(args.runs, args.envs, args.methods or FIGURE_METHODS)
+        runs = load_runs(args.runs, args.envs, args.methods)
         if not runs:
             raise ValueError(f"no runs under {args.runs} (expected ENV/METHOD/seedK/progress.csv)")
         path = plot(runs, args.out, args.envs)

@@ -61,12 +61,22 @@ def run_history(csv_path: Path) -> RunHistory:
     return history
 
 
-def load_runs(root: str | Path, envs=FIGURE_ENVS, methods=METHODS) -> dict:
+def figure_folders(root: str | Path, env: str) -> list[str]:
+    """The run folders under ``<root>/<env>`` of the figure's methods, in any memory
+    (``none``, ``none-gru``, ``none-lstm``), in the figure's order: the figure's protocol trains
+    GRU policies, so its folders are named ``M-gru`` and a bare method name would find none."""
+    folders = [d.name for d in (Path(root) / env).glob("*") if d.is_dir()]
+    ours = [f for f in folders if base_method(f) in METHODS]
+    return sorted(ours, key=lambda f: (METHODS.index(base_method(f)), f))
+
+
+def load_runs(root: str | Path, envs=FIGURE_ENVS, methods=None) -> dict:
     """{env: {method: [one seed's progress rows (a RunHistory), ...]}} for the runs that exist,
-    finished or still training."""
+    finished or still training; ``methods`` are run folder names (default: the figure's
+    methods' folders, :func:`figure_folders`)."""
     runs: dict[str, dict[str, list[list[dict]]]] = {}
     for env in envs:
-        for method in methods:
+        for method in figure_folders(root, env) if methods is None else methods:
             for csv_path in sorted((Path(root) / env / method).glob("seed*/progress.csv")):
                 rows = run_history(csv_path)
                 if rows:

@@ -191,6 +191,21 @@ def test_figure_and_table_from_runs(tmp_path, capsys):
     assert "no runs under" in capsys.readouterr().err
 
 
+def test_the_figure_by_default_draws_the_figures_methods_in_any_memory(tmp_path, capsys):
+    # the figure's protocol trains GRU policies, so its records are M-gru folders: the default
+    # (results/README's command, no --methods) must find them, and leave other methods out
+    for s in range(2):
+        _fake_run(tmp_path, "find-goal", "none-gru", s, [300, 200 + s], "length")
+        _fake_run(tmp_path, "find-goal", "scalecomm-gru", s, [300, 150 + s], "length")
+        _fake_run(tmp_path, "find-goal", "dial-gru", s, [300, 100 + s], "length")
+    runs = load_runs(tmp_path, envs=["find-goal"])
+    assert list(runs["find-goal"]) == ["none-gru", "scalecomm-gru"]  # the figure's order
+    png = tmp_path / "figure.png"
+    assert figure_main(["--runs", str(tmp_path), "--out", str(png), "--envs", "find-goal"]) == 0
+    assert png.is_file()
+    assert "| find-goal (episode length) | SCALE-COMM (GRU) | 2 |" in capsys.readouterr().out
+
+
 def test_mean_ci_uses_scipys_t_quantile():
     m, h = mean_ci([1.0, 2.0, 3.0])
     assert m == 2.0 and h == pytest.approx(4.302653 * 1.0 / math.sqrt(3))
