@@ -336,8 +336,10 @@ def train_config_from_args(args: argparse.Namespace) -> TrainConfig:
 
     env, method = args.env or "warehouse", args.method or "scalecomm"
     overrides: list[str] = list(PROTOCOL.get(env, ()))  # a figure benchmark's settings
-    if env in ITERATIONS and args.iterations is None:  # ... and its budget
-        overrides += [f"iterations={ITERATIONS[env]}", f"eval_every={EVAL_EVERY[env]}"]
+    if env in ITERATIONS:  # ... its evaluation cadence, whatever the budget, and its budget
+        overrides.append(f"eval_every={EVAL_EVERY[env]}")
+        if args.iterations is None:
+            overrides.append(f"iterations={ITERATIONS[env]}")
     for key, value in (
         ("init", args.init), ("init_ckpt", args.init_ckpt), ("wire", args.wire),
         ("seed", args.seed), ("iterations", args.iterations), ("policy.memory", args.recurrent),

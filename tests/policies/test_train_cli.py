@@ -396,6 +396,12 @@ def test_a_figure_benchmark_trains_at_the_sources_budget_and_protocol_by_default
         assert cfg.add_rate_start is None
     short = train_config_from_args(parse(train_parser(), ["--env", env, "--iterations", "3"]))
     assert short.iterations == 3
+    # another budget keeps the benchmark's evaluation cadence (it once fell back to the grids'
+    # default, every 10 steps: the 4x Traffic-Junction run evaluated 2.5x as often as asked)
+    longer = train_config_from_args(parse(train_parser(), ["--env", env, "--iterations", "6000"]))
+    assert (longer.iterations, longer.eval_every) == (6000, cfg.eval_every)
+    asked = ["--env", env, "--iterations", "6000", "--set", "eval_every=5"]
+    assert train_config_from_args(parse(train_parser(), asked)).eval_every == 5
 
 
 def test_the_figure_names_recurrent_rows_and_the_anchor_method():
