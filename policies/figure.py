@@ -217,6 +217,15 @@ def first_step_reaching(histories: list[list[dict]], env: str, level: float) -> 
     return out
 
 
+def method_colors(runs: dict, envs) -> dict[str, str]:
+    """One colour per run folder across every panel, in the order the panels first name them:
+    each panel drawing from matplotlib's cycle alone gave a method another colour where
+    another method was missing before it."""
+    folders = list(dict.fromkeys(m for env in envs for m in runs.get(env, {})))
+    cycle = [f"C{k % 10}" for k in range(len(folders))]
+    return dict(zip(folders, cycle, strict=True))
+
+
 def plot(runs: dict, path: str | Path, envs=FIGURE_ENVS) -> Path:
     from matplotlib.figure import Figure
 
@@ -225,6 +234,7 @@ def plot(runs: dict, path: str | Path, envs=FIGURE_ENVS) -> Path:
         raise ValueError("no runs to plot")
     fig = Figure(figsize=(5.2 * len(envs), 4.0))
     axes = fig.subplots(1, len(envs), squeeze=False)
+    colors = method_colors(runs, envs)
     for axis, env in zip(axes[0], envs, strict=True):
         drawn = []
         for method in runs[env]:
@@ -236,8 +246,9 @@ def plot(runs: dict, path: str | Path, envs=FIGURE_ENVS) -> Path:
             half = np.nan_to_num(np.array([h for _, h in stats]))
             n = values.shape[0]
             drawn.append(mean)
-            (line,) = axis.plot(steps, mean, label=f"{label(method)} (n={n})", lw=1.6)
-            axis.fill_between(steps, mean - half, mean + half, color=line.get_color(), alpha=0.18)
+            color = colors[method]
+            axis.plot(steps, mean, label=f"{label(method)} (n={n})", lw=1.6, color=color)
+            axis.fill_between(steps, mean - half, mean + half, color=color, alpha=0.18)
         if drawn:  # axes fit the means; with few seeds a t-interval is far wider than the data
             low, high = float(np.min(np.concatenate(drawn))), float(np.max(np.concatenate(drawn)))
             margin = 0.15 * max(high - low, 1e-6)
@@ -247,7 +258,8 @@ def plot(runs: dict, path: str | Path, envs=FIGURE_ENVS) -> Path:
         axis.set_xlabel("learning step (PPO iteration, 4,096 env steps)")
         axis.set_ylabel(b.label + ("" if b.higher_is_better else ", lower is better"))
         axis.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=7)
+        if drawn:  # each panel its own: the methods and their seed counts differ by panel
+            axis.legend(fontsize=7)
     # One line across three panels; a narrower figure gets two, else the title is cut.
     gap = "; " if len(envs) >= 3 else ";\n"
     fig.suptitle(

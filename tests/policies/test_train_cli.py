@@ -206,6 +206,35 @@ def test_the_figure_by_default_draws_the_figures_methods_in_any_memory(tmp_path,
     assert "| find-goal (episode length) | SCALE-COMM (GRU) | 2 |" in capsys.readouterr().out
 
 
+def test_a_method_keeps_its_colour_and_every_panel_its_legend(tmp_path, monkeypatch):
+    from matplotlib.axes import Axes
+
+    from policies.figure import plot
+
+    _fake_run(tmp_path, "tj-easy", "scalecomm-gru", 0, [0.3, 0.4], "success")
+    for method in ("none-gru", "scalecomm-gru"):
+        _fake_run(tmp_path, "find-goal", method, 0, [300, 200], "length")
+    drawn, legends = {}, []
+    original_plot, original_legend = Axes.plot, Axes.legend
+
+    def spy_plot(self, *args, **kwargs):
+        drawn.setdefault(kwargs["label"].split(" (n=")[0], set()).add(kwargs["color"])
+        return original_plot(self, *args, **kwargs)
+
+    def spy_legend(self, *args, **kwargs):
+        legends.append(self.get_title())
+        return original_legend(self, *args, **kwargs)
+
+    monkeypatch.setattr(Axes, "plot", spy_plot)
+    monkeypatch.setattr(Axes, "legend", spy_legend)
+    plot(load_runs(tmp_path, envs=["tj-easy", "find-goal"]), tmp_path / "f.png",
+         ["tj-easy", "find-goal"])  # fmt: skip
+    # SCALE-COMM is the first line of one panel and the second of the other: one colour for it
+    assert len(drawn["SCALE-COMM (GRU)"]) == 1
+    assert drawn["SCALE-COMM (GRU)"] != drawn["no communication (GRU)"]
+    assert legends == ["tj-easy", "find-goal"]
+
+
 def test_mean_ci_uses_scipys_t_quantile():
     m, h = mean_ci([1.0, 2.0, 3.0])
     assert m == 2.0 and h == pytest.approx(4.302653 * 1.0 / math.sqrt(3))
