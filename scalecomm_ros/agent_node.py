@@ -313,10 +313,13 @@ class AgentHost(Node):
     def forward_stats(self) -> tuple[float | None, float | None]:
         """Median and p99 of the batched forward pass [ms], shared by every robot of the host:
         computed at most once a second, not once per robot's status (at 128 robots the
-        statuses' percentiles were an eighth of the host's time)."""
+        statuses' percentiles were an eighth of the host's time). A summary of no passes is not
+        kept: a robot's status at going live (before any pass) would otherwise stand for the
+        second after, and a short episode's last status said "no forward pass" (a flaky test)."""
         now = time.monotonic()
         cached = self._forward_stats
-        if cached is None or now - cached[0] >= 1.0:
+        empty = cached is not None and cached[1][0] is None and len(self.forward_times) > 0
+        if cached is None or empty or now - cached[0] >= 1.0:
             cached = self._forward_stats = (now, median_and_p99(self.forward_times))
         return cached[1]
 

@@ -395,6 +395,13 @@ def test_a_hosts_statuses_share_one_forward_pass_summary_a_second(nodes):
     host._forward_stats = (host._forward_stats[0] - 1.0, host._forward_stats[1])  # a second on
     assert host.status_of(host.robots[0])["forward_ms_p99"] > statuses[0]["forward_ms_p99"]
     assert median_and_p99([]) == (None, None)
+    # A summary of no passes (a robot's status at going live) does not stand for the second
+    # after: the first pass shows at once
+    host.forward_times.clear()
+    host._forward_stats = None
+    assert host.status_of(host.robots[0])["forward_ms_p99"] is None
+    host.forward_times.append(0.002)
+    assert host.status_of(host.robots[0])["forward_ms_p99"] == pytest.approx(2.0)
 
 
 def test_a_hosts_own_broadcasts_are_known_however_late_they_return_and_forgeries_are_not(nodes):
