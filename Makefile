@@ -127,7 +127,7 @@ bench-shared-queue: setup
 # cores, a run's time on a Ray cluster with --ray-address; resumes where it stopped, and skips
 # what results/figure records).
 bench-marl: setup
-	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --out docs/marl_benchmarks.png --table results/figure/table.md
+	$(PY) bench/marl_figure.py --backend ray --runs runs/figure --records results/figure --out docs/figure_records.png --table results/figure/table.md
 
 plan-marl: setup
 	$(PY) bench/marl_figure.py --runs runs/figure --records results/figure --plan

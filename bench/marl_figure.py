@@ -2,7 +2,7 @@
 
     python bench/marl_figure.py [--seeds 0 1 2 3 4] [--runs runs/marl]
                                 [--backend ray|serial] [--ray-address ADDR] [--threads-per-run 1]
-                                [--out docs/marl_benchmarks.png] [--table runs/marl/table.md]
+                                [--out RUNS/figure.png] [--table RUNS/table.md]
 
 The runs are one grid of the project's grid runner (:mod:`policies.grid`), as every table's:
 ``--backend ray`` (the default) trains as Ray tasks on this machine's cores (2 here: two
@@ -131,8 +131,10 @@ def main(argv=None) -> int:
         "--set", action="append", default=[], metavar="KEY=VALUE",
         help="override a training config field in every run (as scalecomm train --set)",
     )  # fmt: skip
-    parser.add_argument("--out", default="docs/marl_benchmarks.png", help="figure PNG")
-    parser.add_argument("--table", default="runs/marl/table.md", help="markdown table")
+    # Both follow --runs by default, so no call overwrites another grid's figure or a figure
+    # that docs/ keeps (docs/marl_benchmarks.png is the former protocol's, kept as history).
+    parser.add_argument("--out", help="figure PNG (default: RUNS/figure.png)")
+    parser.add_argument("--table", help="markdown table (default: RUNS/table.md)")
     parser.add_argument("--no-progress", action="store_true", help="no tqdm bar")
     parser.add_argument(
         "--recurrent", choices=["none", "gru", "lstm"], default=MEMORY,
@@ -172,6 +174,8 @@ def main(argv=None) -> int:
         flags += ["--iterations", str(args.iterations)] if args.iterations else []
         refuse_bad_train_flags(parser, flags + [f for item in args.set for f in ("--set", item)])
     runs, threads = Path(args.runs), args.threads_per_run or 1
+    args.out = args.out or str(runs / "figure.png")
+    args.table = args.table or str(runs / "table.md")
     records = Path(args.records) if args.records else None
     if records is not None and records.resolve() == runs.resolve():
         parser.error("--records must not be the runs' own root")

@@ -649,6 +649,7 @@ def figure_main(argv: Sequence[str] | None = None, prog: str = "scalecomm figure
         path = plot(runs, args.out, args.envs)
         text = table(runs, args.envs, worth=args.message_worth)
         if args.table:
+            Path(args.table).parent.mkdir(parents=True, exist_ok=True)
             Path(args.table).write_text(text)
         print(text, end="")
         print(f"figure -> {path}")

@@ -1,6 +1,6 @@
 """The benchmark figure (learning curves, mean and 95 % CI over seeds) and its table.
 
-    scalecomm figure --runs runs/marl --out docs/marl_benchmarks.png
+    scalecomm figure --runs results/figure --out docs/figure_records.png
 
 Reads ``<runs>/<env>/<method>/seed<k>/progress.csv`` (written by :func:`policies.trainer.train`),
 takes each run's evaluation rows (the ``eval/<metric>`` column), and draws one panel per

@@ -308,6 +308,13 @@ def test_the_figure_runner_records_finished_runs_and_another_machine_skips_them(
     assert (tmp_path / "machine_b" / "tj-easy" / "none" / "seed0" / "checkpoint.pt").is_file()
     assert "records a run of another config" in capsys.readouterr().out
     assert (record / "config.yaml").read_text() == kept  # the record is not overwritten
+    machine_c = tmp_path / "machine_c"  # no --out, --table: both go to the runs root
+    argv = ["--runs", str(machine_c), "--records", str(records), "--envs", "tj-easy"]
+    argv += ["--methods", "none", "--seeds", "0", "--iterations", "2", "--no-progress"]
+    argv += ["--backend", "serial", "--recurrent", "none", "--record-episodes", "5", *sets]
+    assert figure.main(argv) == 0
+    assert (machine_c / "figure.png").stat().st_size > 10_000
+    assert "| 1 |" in (machine_c / "table.md").read_text()
     assert figure.main(["--runs", str(records), "--records", str(records)]) == 2
     assert capsys.readouterr().err.strip().splitlines()[-1].startswith("error: --records")
 
