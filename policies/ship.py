@@ -33,6 +33,9 @@ from policies.evaluate_policy import EVAL_ONLY, evaluate_policy_file
 from sim_world import WarehouseConfig
 from sim_world.stats import paired_difference
 
+REPO = Path(__file__).resolve().parents[1]
+"""The repository: the verdict names files inside it relative to it."""
+
 TEST_SEED = 20_000
 """First world seed of the test: after the table's worlds (10,000 + e) and before the training
 worlds (from 10,000,000, :data:`policies.train_config.TRAIN_SEED_STRIDE`)."""
@@ -134,6 +137,16 @@ def best_candidate(runs: Path, policies: Sequence[Path] = ()) -> Candidate:
     )
 
 
+def portable(path: str | Path) -> str:
+    """``path`` as a verdict keeps it: relative to :data:`REPO` when inside it (the verdict
+    is committed under results/, and another clone has the repository elsewhere), else as
+    given (a runs root of the machine that trained it)."""
+    try:
+        return str(Path(path).resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def compare_with_shipped(
     candidate: Candidate,
     shipped: Path,
@@ -191,5 +204,8 @@ def ship(
     if write and verdict.decision == "ship":
         replace_shipped(Path(candidate.path), Path(shipped))
         verdict.written = True
-    (runs / "ship.json").write_text(json.dumps(asdict(verdict), indent=1))
+    record = asdict(verdict)
+    record["shipped"] = portable(verdict.shipped)
+    record["candidate"]["path"] = portable(verdict.candidate.path)
+    (runs / "ship.json").write_text(json.dumps(record, indent=1))
     return verdict

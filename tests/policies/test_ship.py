@@ -11,7 +11,7 @@ import pytest
 from policies.cli import ship_main
 from policies.export import DEFAULT_POLICY_DIR
 from policies.runtime import export_untrained_policy
-from policies.ship import TEST_SEED, best_candidate
+from policies.ship import REPO, TEST_SEED, best_candidate, portable
 from sim_world.config import world_config
 
 TRAINED = DEFAULT_POLICY_DIR / "scalecomm_small.pt"
@@ -90,6 +90,14 @@ def test_a_better_candidate_is_shipped_with_its_copies_and_a_worse_one_is_not(
     assert ship_main([*argv, "--write"]) == 0
     assert capsys.readouterr().out.startswith("keep: ")
     assert shipped.read_bytes() == TRAINED.read_bytes()
+
+
+def test_the_verdict_names_the_repositorys_files_relative_to_it(tmp_path):
+    """ship.json is committed (results/tables_*): a shipped file of the repository is named
+    as another clone finds it; a file outside (another machine's runs root) as given."""
+    assert portable(TRAINED) == "policies/default_policy/scalecomm_small.pt"
+    assert portable(REPO / "results" / ".." / "README.md") == "README.md"
+    assert portable(tmp_path / "seed1" / "policy.pt") == str(tmp_path / "seed1" / "policy.pt")
 
 
 @pytest.mark.parametrize(
