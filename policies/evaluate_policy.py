@@ -220,17 +220,20 @@ def convergence(histories: dict[str, list[dict]]) -> dict:
     """The runs' gain over their last quarter (mean over seeds, relative) in held-out deliveries
     (``eval/deliveries``, when the runs evaluated during training: ``--set eval_every=N --set
     eval_episodes=M``), else in their training episodes' deliveries; and whether every seed
-    gained less than :data:`CONVERGED_GAIN`."""
+    gained less than :data:`CONVERGED_GAIN`; ``seed_gains`` gives each seed's, so a row "not
+    flat" by one seed's noisy last evaluations shows it."""
     for key, source in (("eval/deliveries", "held-out"), ("charts/deliveries", "training")):
-        gains = [last_quarter_gain(h, key) for h in histories.values()]
-        gains = [g for g in gains if g == g]
+        gains = {seed: last_quarter_gain(h, key) for seed, h in sorted(histories.items())}
+        gains = {seed: g for seed, g in gains.items() if g == g}
         if gains:
             return {
-                "last_quarter_gain": float(np.mean(gains)),
+                "last_quarter_gain": float(np.mean(list(gains.values()))),
+                "seed_gains": gains,
                 "gain_source": source,
-                "converged": all(g < CONVERGED_GAIN for g in gains),
+                "converged": all(g < CONVERGED_GAIN for g in gains.values()),
             }
-    return {"last_quarter_gain": float("nan"), "gain_source": "", "converged": False}
+    return {"last_quarter_gain": float("nan"), "seed_gains": {}, "gain_source": "",
+            "converged": False}  # fmt: skip
 
 
 def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> list[dict]:
@@ -289,6 +292,11 @@ def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> li
     return out
 
 
+def percent_text(fraction: float) -> str:
+    """A relative gain in percent, one decimal, signed (+ 0.0: no "-0.0" for a flat line)."""
+    return f"{round(100 * fraction, 1) + 0.0:+.1f}"
+
+
 def markdown(rows: list[dict], header: str = "") -> str:
     lines = [header] if header else []
     lines += [
@@ -306,8 +314,11 @@ def markdown(rows: list[dict], header: str = "") -> str:
         gain_text = ""
         if gain == gain:
             mark = "" if r["gain_source"] == "held-out" else " †"
-            percent = round(100 * gain, 1) + 0.0  # + 0.0: no "-0.0" for a flat line
-            gain_text = f"{percent:+.1f} %{mark}" + ("" if r["converged"] else " (not flat)")
+            gain_text = f"{percent_text(gain)} %{mark}"
+            seeds = r.get("seed_gains", {})
+            notes = [" / ".join(percent_text(g) for g in seeds.values())] if len(seeds) > 1 else []
+            notes += [] if r["converged"] else ["not flat"]
+            gain_text += f" ({'; '.join(notes)})" if notes else ""
             if mark:
                 footnote = (
                     "\n† in the training episodes' deliveries: those runs did not evaluate on "

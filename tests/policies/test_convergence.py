@@ -62,6 +62,21 @@ def test_table_says_which_rows_are_still_improving_and_from_which_episodes():
     del learned["dial"]["histories"]["seed0"]
     rows = {r["key"]: r for r in table_rows({}, learned)}
     assert not rows["dial"]["converged"] and rows["dial"]["gain_source"] == "training"
+    assert rows["dial"]["seed_gains"] == {"seed1": rows["dial"]["last_quarter_gain"]}
     text = markdown(list(rows.values()))
     assert "+9.1 % † (not flat)" in text and "† in the training episodes" in text
     assert "| +0.0 % |" in text
+
+
+def test_a_row_of_several_seeds_shows_each_seeds_gain_so_one_noisy_seed_is_seen():
+    kpi = dict(deliveries=30.0, unassigned_pct=1.0, idle_pct=2.0, conflicts=0.0, collisions=0.0)
+    climbing = 20 + 0.1 * np.arange(1, 101)  # +9.1 % over its last quarter
+    learned = {
+        "none": {
+            "seeds": {"seed0": [kpi], "seed1": [kpi]},
+            "histories": {"seed1": _history(climbing), "seed0": _history(np.full(100, 30.0))},
+        },
+    }
+    (row,) = table_rows({}, learned)
+    assert list(row["seed_gains"]) == ["seed0", "seed1"] and not row["converged"]
+    assert "| +4.5 % (+0.0 / +9.1; not flat) |" in markdown([row])
