@@ -19,6 +19,7 @@ seeds x episodes; "seed sd" is the sd of the per-seed means. Writes ``<out>.md``
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -28,7 +29,7 @@ from policies.checkpoint import load_trained
 from policies.data import world_fingerprint
 from policies.envs import env_spec
 from policies.evaluate import run_episodes as run_learned
-from policies.learning_curves import CONVERGED_GAIN, last_quarter_gain, read_csv
+from policies.learning_curves import CONVERGED_GAIN, last_quarter_fit, read_csv
 from policies.run_record import revisions_note
 from policies.runtime import PolicyRuntime
 from sim_world import WarehouseConfig
@@ -220,20 +221,23 @@ def convergence(histories: dict[str, list[dict]]) -> dict:
     """The runs' gain over their last quarter (mean over seeds, relative) in held-out deliveries
     (``eval/deliveries``, when the runs evaluated during training: ``--set eval_every=N --set
     eval_episodes=M``), else in their training episodes' deliveries; and whether every seed
-    gained less than :data:`CONVERGED_GAIN`; ``seed_gains`` gives each seed's, so a row "not
-    flat" by one seed's noisy last evaluations shows it."""
+    gained less than :data:`CONVERGED_GAIN`. ``seed_gains`` gives each seed's and
+    ``gain_se`` the standard error of one seed's gain (its line's residuals, root mean square
+    over the seeds), so a row "not flat" by one seed's noisy evaluations shows it."""
     for key, source in (("eval/deliveries", "held-out"), ("charts/deliveries", "training")):
-        gains = {seed: last_quarter_gain(h, key) for seed, h in sorted(histories.items())}
-        gains = {seed: g for seed, g in gains.items() if g == g}
-        if gains:
+        fits = {seed: last_quarter_fit(h, key) for seed, h in sorted(histories.items())}
+        fits = {seed: fit for seed, fit in fits.items() if fit[0] == fit[0]}
+        if fits:
+            errors = [se for _, se in fits.values() if se == se]
             return {
-                "last_quarter_gain": float(np.mean(list(gains.values()))),
-                "seed_gains": gains,
+                "last_quarter_gain": float(np.mean([g for g, _ in fits.values()])),
+                "seed_gains": {seed: g for seed, (g, _) in fits.items()},
+                "gain_se": float(np.sqrt(np.mean(np.square(errors)))) if errors else math.nan,
                 "gain_source": source,
-                "converged": all(g < CONVERGED_GAIN for g in gains.values()),
+                "converged": all(g < CONVERGED_GAIN for g, _ in fits.values()),
             }
-    return {"last_quarter_gain": float("nan"), "seed_gains": {}, "gain_source": "",
-            "converged": False}  # fmt: skip
+    return {"last_quarter_gain": math.nan, "seed_gains": {}, "gain_se": math.nan,
+            "gain_source": "", "converged": False}  # fmt: skip
 
 
 def table_rows(reference: dict[str, list[dict]], learned: dict[str, dict]) -> list[dict]:
@@ -315,9 +319,11 @@ def markdown(rows: list[dict], header: str = "") -> str:
         if gain == gain:
             mark = "" if r["gain_source"] == "held-out" else " †"
             gain_text = f"{percent_text(gain)} %{mark}"
-            seeds = r.get("seed_gains", {})
-            notes = [" / ".join(percent_text(g) for g in seeds.values())] if len(seeds) > 1 else []
-            notes += [] if r["converged"] else ["not flat"]
+            seeds, error = r.get("seed_gains", {}), r.get("gain_se", math.nan)
+            # each seed's gain, then one seed's standard error: "+0.4 / +3.0 ± 1.2"
+            spread = " / ".join(percent_text(g) for g in seeds.values()) if len(seeds) > 1 else ""
+            spread += (" " if spread else "") + f"± {100 * error:.1f}" if error == error else ""
+            notes = ([spread] if spread else []) + ([] if r["converged"] else ["not flat"])
             gain_text += f" ({'; '.join(notes)})" if notes else ""
             if mark:
                 footnote = (

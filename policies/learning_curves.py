@@ -45,6 +45,15 @@ def last_quarter_gain(history: list[dict], key: str, fraction: float = 0.25) -> 
     noisy; the line is what "still improving" means): (line at the last iteration - line at the
     stretch's start) / |line at its start|. NaN with fewer than two points there, or a line
     through zero at the start."""
+    return last_quarter_fit(history, key, fraction)[0]
+
+
+def last_quarter_fit(
+    history: list[dict], key: str, fraction: float = 0.25
+) -> tuple[float, float]:
+    """(gain, its standard error): :func:`last_quarter_gain` and the scatter the line's own
+    residuals put on it (the slope's standard error over the stretch, relative; NaN with fewer
+    than three points). A gain smaller than its error is the evaluations' noise, not a rise."""
     import numpy as np
 
     last = max((r["iteration"] for r in history if r.get("iteration") == r.get("iteration")),
@@ -56,11 +65,18 @@ def last_quarter_gain(history: list[dict], key: str, fraction: float = 0.25) -> 
         if r.get(key) == r.get(key) and key in r and r["iteration"] >= start
     ]
     if len({it for it, _ in points}) < 2:
-        return float("nan")
+        return float("nan"), float("nan")
     x, y = np.array(points, dtype=float).T
     slope, intercept = np.polyfit(x, y, 1)
     first, end = slope * start + intercept, slope * last + intercept
-    return float((end - first) / abs(first)) if first != 0 else float("nan")
+    if first == 0:
+        return float("nan"), float("nan")
+    gain = float((end - first) / abs(first))
+    if len(x) < 3:
+        return gain, float("nan")
+    residual = y - (slope * x + intercept)
+    slope_se = np.sqrt(residual @ residual / (len(x) - 2) / ((x - x.mean()) @ (x - x.mean())))
+    return gain, float(slope_se * (last - start) / abs(first))
 
 
 def curves_of(history: list[dict]) -> tuple[tuple[str, str], ...]:

@@ -7,7 +7,7 @@ import math
 import numpy as np
 
 from policies.evaluate_policy import markdown, table_rows
-from policies.learning_curves import last_quarter_gain
+from policies.learning_curves import last_quarter_fit, last_quarter_gain
 
 
 def _history(values, key="eval/deliveries", every=1):
@@ -64,8 +64,8 @@ def test_table_says_which_rows_are_still_improving_and_from_which_episodes():
     assert not rows["dial"]["converged"] and rows["dial"]["gain_source"] == "training"
     assert rows["dial"]["seed_gains"] == {"seed1": rows["dial"]["last_quarter_gain"]}
     text = markdown(list(rows.values()))
-    assert "+9.1 % † (not flat)" in text and "† in the training episodes" in text
-    assert "| +0.0 % |" in text
+    assert "+9.1 % † (± 0.0; not flat)" in text and "† in the training episodes" in text
+    assert "| +0.0 % (± 0.0) |" in text
 
 
 def test_a_row_of_several_seeds_shows_each_seeds_gain_so_one_noisy_seed_is_seen():
@@ -79,4 +79,20 @@ def test_a_row_of_several_seeds_shows_each_seeds_gain_so_one_noisy_seed_is_seen(
     }
     (row,) = table_rows({}, learned)
     assert list(row["seed_gains"]) == ["seed0", "seed1"] and not row["converged"]
-    assert "| +4.5 % (+0.0 / +9.1; not flat) |" in markdown([row])
+    assert "| +4.5 % (+0.0 / +9.1 ± 0.0; not flat) |" in markdown([row])
+
+
+def test_the_gains_standard_error_is_the_scatter_of_gains_of_flat_noisy_runs():
+    """64 iterations evaluated every 4 on a flat 45 with an evaluation sd of 0.45 (the medium
+    table's): the gain of a truly flat run scatters by about 1.2 %, as its standard error says,
+    so the 1 % test is at the noise of one seed."""
+    rng = np.random.default_rng(1)
+    fits = [
+        last_quarter_fit(_history(45 + rng.normal(0, 0.45, 64), every=4), "eval/deliveries")
+        for _ in range(2000)
+    ]
+    gains, errors = np.array(fits).T
+    assert abs(gains.mean()) < 0.001
+    assert math.isclose(gains.std(), np.sqrt(np.mean(errors**2)), rel_tol=0.1)
+    assert 0.010 < gains.std() < 0.014
+    assert math.isnan(last_quarter_fit(_history(np.arange(1.0, 101.0), every=20), "eval/deliveries")[1])
