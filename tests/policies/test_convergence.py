@@ -95,4 +95,5 @@ def test_the_gains_standard_error_is_the_scatter_of_gains_of_flat_noisy_runs():
     assert abs(gains.mean()) < 0.001
     assert math.isclose(gains.std(), np.sqrt(np.mean(errors**2)), rel_tol=0.1)
     assert 0.010 < gains.std() < 0.014
-    assert math.isnan(last_quarter_fit(_history(np.arange(1.0, 101.0), every=20), "eval/deliveries")[1])
+    two_points = _history(np.arange(1.0, 101.0), every=20)  # at 80 and 100: a gain, no error
+    assert math.isnan(last_quarter_fit(two_points, "eval/deliveries")[1])
