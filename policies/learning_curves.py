@@ -48,9 +48,7 @@ def last_quarter_gain(history: list[dict], key: str, fraction: float = 0.25) -> 
     return last_quarter_fit(history, key, fraction)[0]
 
 
-def last_quarter_fit(
-    history: list[dict], key: str, fraction: float = 0.25
-) -> tuple[float, float]:
+def last_quarter_fit(history: list[dict], key: str, fraction: float = 0.25) -> tuple[float, float]:
     """(gain, its standard error): :func:`last_quarter_gain` and the scatter the line's own
     residuals put on it (the slope's standard error over the stretch, relative; NaN with fewer
     than three points). A gain smaller than its error is the evaluations' noise, not a rise."""
