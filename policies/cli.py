@@ -486,6 +486,11 @@ def eval_main(argv: Sequence[str] | None = None, prog: str = "scalecomm eval") -
     parser.add_argument("--out", help="write <out>.md, <out>.json and <out>.png")
     parser.add_argument("--no-reference", action="store_true", help="skip random..oracle rows")
     parser.add_argument(
+        "--against", metavar="DIR",
+        help="with --runs: also pair each row with the same row of the runs (or records) under "
+        "DIR, world by world: e.g. the same table at half the budget",
+    )  # fmt: skip
+    parser.add_argument(
         "--token",
         action="store_true",
         help="--policy files: exchange prototype ids (codebook rows) instead of messages, "
@@ -508,6 +513,8 @@ def eval_main(argv: Sequence[str] | None = None, prog: str = "scalecomm eval") -
     args = parse(parser, argv)
     if not args.runs and not args.policy:
         parser.error("give --runs DIR and/or --policy FILE")
+    if args.against and not (args.runs and Path(args.against).is_dir()):
+        parser.error(f"--against {args.against}: needs --runs and a directory of runs")
 
     def body() -> int:
         import torch
@@ -538,6 +545,7 @@ def eval_main(argv: Sequence[str] | None = None, prog: str = "scalecomm eval") -
                     args.sample,
                     not args.no_reference,
                     out,
+                    Path(args.against) if args.against else None,
                 )
             )
         return 0

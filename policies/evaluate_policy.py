@@ -395,6 +395,42 @@ def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) 
     return "\n".join(lines) + "\n"
 
 
+def budgets_text(entry: dict) -> str:
+    """A row's training budget: its seeds' iterations, e.g. "128" or "64, 128"."""
+    return ", ".join(str(i) for i in sorted(set(entry["iterations"].values())))
+
+
+def against_markdown(learned: dict[str, dict], other: dict[str, dict], other_root: Path) -> str:
+    """Each learned row that ``other`` (the rows of another runs root: the same table trained
+    at another budget, say) has too: here minus there, paired world by world (a row's figure on
+    a world is the mean over its seeds, as in :func:`paired_markdown`). Twice the budget tied
+    with the budget is what "trained to convergence" means where a curve's last quarter is too
+    noisy to say; a row both roots lack is left out."""
+    here, there = per_world_deliveries({}, learned), per_world_deliveries({}, other)
+    labels = dict(LEARNED_ROWS)
+    lines = [
+        f"Against `{other_root}` (the same rows, the same held-out worlds), paired world by world:",
+        "",
+        "| row | iterations here | mean here | iterations there | mean there "
+        "| here minus there (95 % CI) |",
+        "|---|---|---|---|---|---|",
+    ]
+    header = len(lines)
+    for key in [k for k, _ in LEARNED_ROWS if k in here and k in there]:
+        if len(here[key]) != len(there[key]):
+            continue  # evaluated on other worlds: nothing to pair
+        mean, low, high = paired_difference(here[key], there[key])
+        verdict = "above" if low > 0 else "below" if high < 0 else "tied"
+        lines.append(
+            f"| {labels[key]} | {budgets_text(learned[key])} | {here[key].mean():.2f} | "
+            f"{budgets_text(other[key])} | {there[key].mean():.2f} | "
+            f"{mean:+.2f} ({low:+.2f} .. {high:+.2f}, {verdict}) |"
+        )
+    if len(lines) == header:
+        lines.append("| (no row of both roots on the same worlds) | | | | | |")
+    return "\n".join(lines) + "\n"
+
+
 def plot_table(rows: list[dict], learned: dict[str, dict], path: str | Path) -> None:
     from matplotlib.figure import Figure
 
@@ -433,7 +469,8 @@ def plot_table(rows: list[dict], learned: dict[str, dict], path: str | Path) -> 
     ax_curve.set_xlabel("env steps (M)")
     ax_curve.set_ylabel("training deliveries / episode (sampled actions, mean over seeds)")
     ax_curve.grid(alpha=0.3)
-    ax_curve.legend(fontsize=7)
+    if ax_curve.get_legend_handles_labels()[0]:  # records without curves, no reference rows
+        ax_curve.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=100)
 
@@ -492,9 +529,12 @@ def write_table(
     sample: bool = False,
     reference: bool = True,
     out: Path | None = None,
+    against: Path | None = None,
 ) -> str:
-    """The throughput table of the PPO runs under ``runs`` (plus the reference rows); writes
-    ``<out>.md``, ``<out>.json`` and ``<out>.png`` when ``out`` is given and returns the text."""
+    """The throughput table of the PPO runs under ``runs`` (plus the reference rows, and with
+    ``against`` each row paired with the same row of that runs root: :func:`against_markdown`);
+    writes ``<out>.md``, ``<out>.json`` and ``<out>.png`` when ``out`` is given and returns the
+    text."""
     cache = runs / "reference_kpis.json"
     ref = reference_kpis(world, episodes, seed, cache) if reference else {}
     learned = evaluate_runs(runs, world, episodes, seed, sample)
@@ -505,6 +545,9 @@ def write_table(
         f"world seeds {seed}..{seed + episodes - 1})\n",
     )
     text += "\n" + paired_markdown(ref, learned)
+    if against is not None:
+        other = evaluate_runs(against, world, episodes, seed, sample, progress=False)
+        text += "\n" + against_markdown(learned, other, against)
     text += "".join(f"\n{line}\n" for line in mixed_phase1(runs, learned))
     notes = [revisions_note(f"row `{key}`", [runs / EVAL_ONLY.get(key, key) / name
                                               for name in entry["seeds"]])
