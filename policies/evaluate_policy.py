@@ -400,34 +400,53 @@ def budgets_text(entry: dict) -> str:
     return ", ".join(str(i) for i in sorted(set(entry["iterations"].values())))
 
 
+def same_seeds(here: dict, there: dict) -> tuple[dict, dict]:
+    """Two entries of one row cut to the seeds both have (both whole when they share none):
+    a row at twice the budget is compared with the same training seeds at the budget."""
+    shared = sorted(set(here["seeds"]) & set(there["seeds"]))
+    if not shared:
+        return here, there
+
+    def cut(entry):
+        return {part: {s: v for s, v in entry[part].items() if s in shared}
+                for part in ("seeds", "iterations", "histories") if part in entry}  # fmt: skip
+
+    return cut(here), cut(there)
+
+
 def against_markdown(learned: dict[str, dict], other: dict[str, dict], other_root: Path) -> str:
     """Each learned row that ``other`` (the rows of another runs root: the same table trained
-    at another budget, say) has too: here minus there, paired world by world (a row's figure on
-    a world is the mean over its seeds, as in :func:`paired_markdown`). Twice the budget tied
-    with the budget is what "trained to convergence" means where a curve's last quarter is too
-    noisy to say; a row both roots lack is left out."""
-    here, there = per_world_deliveries({}, learned), per_world_deliveries({}, other)
+    at another budget, say) has too: here minus there on the seeds both have
+    (:func:`same_seeds`), paired world by world (a row's figure on a world is the mean over
+    those seeds, as in :func:`paired_markdown`). Twice the budget tied with the budget is what
+    "trained to convergence" means where a curve's last quarter is too noisy to say; a row
+    both roots lack is left out."""
     labels = dict(LEARNED_ROWS)
     lines = [
-        f"Against `{other_root}` (the same rows, the same held-out worlds), paired world by world:",
+        f"Against `{other_root}` (the same rows and seeds, the same held-out worlds), paired "
+        "world by world:",
         "",
-        "| row | iterations here | mean here | iterations there | mean there "
+        "| row | seeds | iterations here | mean here | iterations there | mean there "
         "| here minus there (95 % CI) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     header = len(lines)
-    for key in [k for k, _ in LEARNED_ROWS if k in here and k in there]:
-        if len(here[key]) != len(there[key]):
+    for key in [k for k, _ in LEARNED_ROWS if k in learned and k in other]:
+        mine, theirs = same_seeds(learned[key], other[key])
+        here = per_world_deliveries({}, {key: mine}).get(key)
+        there = per_world_deliveries({}, {key: theirs}).get(key)
+        if here is None or there is None or len(here) != len(there):
             continue  # evaluated on other worlds: nothing to pair
-        mean, low, high = paired_difference(here[key], there[key])
+        mean, low, high = paired_difference(here, there)
         verdict = "above" if low > 0 else "below" if high < 0 else "tied"
+        seeds = ", ".join(sorted(set(mine["seeds"]) | set(theirs["seeds"])))
         lines.append(
-            f"| {labels[key]} | {budgets_text(learned[key])} | {here[key].mean():.2f} | "
-            f"{budgets_text(other[key])} | {there[key].mean():.2f} | "
+            f"| {labels[key]} | {seeds} | {budgets_text(mine)} | {here.mean():.2f} | "
+            f"{budgets_text(theirs)} | {there.mean():.2f} | "
             f"{mean:+.2f} ({low:+.2f} .. {high:+.2f}, {verdict}) |"
         )
     if len(lines) == header:
-        lines.append("| (no row of both roots on the same worlds) | | | | | |")
+        lines.append("| (no row of both roots on the same worlds) | | | | | | |")
     return "\n".join(lines) + "\n"
 
 

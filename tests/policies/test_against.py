@@ -31,7 +31,7 @@ def test_each_shared_row_is_paired_world_by_world_and_says_above_tied_or_below(t
     }
     text = against_markdown(long, short, tmp_path / "short")
     lines = {line.split(" | ")[0]: line for line in text.splitlines() if line.startswith("| ")}
-    assert "| 128 | 21.50 | 64 | 20.50 | +1.00 (" in lines["| no messages (method none)"]
+    assert "| seed0 | 128 | 21.50 | 64 | 20.50 | +1.00 (" in lines["| no messages (method none)"]
     assert lines["| no messages (method none)"].endswith("above) |")
     assert "+0.00 (" in lines["| SCALE-COMM (the paper's recipe)"]
     assert lines["| SCALE-COMM (the paper's recipe)"].endswith("tied) |")
@@ -39,6 +39,19 @@ def test_each_shared_row_is_paired_world_by_world_and_says_above_tied_or_below(t
     assert str(tmp_path / "short") in text
     nothing = against_markdown({"dial": long["dial"]}, short, tmp_path)
     assert "(no row of both roots on the same worlds)" in nothing
+
+
+def test_the_rows_are_cut_to_the_seeds_both_roots_have(tmp_path):
+    """One seed at 128 iterations against three at 64: against the same seed, not the mean."""
+    here = {"none": _row({"seed0": [30.0, 30.0]}, 128)}
+    there = {
+        "none": _row({"seed0": [29.0, 29.0], "seed1": [20.0, 20.0], "seed2": [20.0, 20.0]}, 64)
+    }
+    line = next(x for x in against_markdown(here, there, tmp_path).splitlines() if "none" in x)
+    assert "| seed0 | 128 | 30.00 | 64 | 29.00 | +1.00 (" in line
+    other = {"none": _row({"seed5": [20.0, 22.0]}, 64)}  # no seed in common: every seed
+    line = next(x for x in against_markdown(here, other, tmp_path).splitlines() if "none" in x)
+    assert "| seed0, seed5 | 128 | 30.00 | 64 | 21.00 |" in line
 
 
 def test_a_row_evaluated_on_other_worlds_is_not_paired(tmp_path):
@@ -87,4 +100,4 @@ def test_eval_against_puts_the_pairing_under_the_table(tmp_path, capsys):
     assert eval_main(argv) == 0
     text = (tmp_path / "table.md").read_text()
     assert f"Against `{tmp_path / 'short'}`" in text
-    assert "| no messages (method none) | 128 | 21.00 | 64 | 20.17 | +0.83 (" in text
+    assert "| no messages (method none) | seed0 | 128 | 21.00 | 64 | 20.17 | +0.83 (" in text
