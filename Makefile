@@ -19,7 +19,7 @@ MSG_FILES := $(wildcard msg_schemas/msg/*.msg) msg_schemas/CMakeLists.txt msg_sc
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
 
-.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables plan-tables bench-shared-queue bench-marl plan-marl bench-anchors soak lint format clean
+.PHONY: setup browser demo test bench bench-repr bench-ppo bench-tables plan-tables bench-convergence bench-shared-queue bench-marl plan-marl bench-anchors soak lint format clean
 
 setup: $(STAMP) $(MSG_STAMP) browser
 
@@ -111,6 +111,16 @@ bench-tables: setup
 	$(PY) -m policies ship --runs results/tables_small --policies runs/tables_small --scenario decentralised --layout small --write
 	$(PY) bench/ppo_table.py $(TABLES_MEDIUM) --backend ray --train-ssl
 	$(PY) -m policies ship --runs results/tables_medium --policies runs/tables_medium --scenario decentralised --layout medium --write
+
+# The tables' convergence test where a curve's last quarter is too noisy to tell (docs/ppo.md):
+# the `none` and `scalecomm` rows at twice the budget, seed 0, on each table's Phase I, paired
+# world by world with the same seed of the table (scalecomm eval --against).
+CONVERGENCE = --rows none scalecomm --seeds 0 --iterations 128 $(TABLE_EVAL) --train-ssl
+bench-convergence: setup
+	$(PY) bench/ppo_table.py --scenario decentralised --layout small --runs runs/tables_small_128 --ssl-dir runs/tables_small/ssl --records results/tables_small_128 $(CONVERGENCE) --backend ray
+	$(PY) -m policies eval --runs results/tables_small_128 --against results/tables_small --scenario decentralised --layout small --out results/tables_small_128/table
+	$(PY) bench/ppo_table.py --scenario decentralised --layout medium --runs runs/tables_medium_128 --ssl-dir runs/tables_medium/ssl --records results/tables_medium_128 $(CONVERGENCE) --backend ray
+	$(PY) -m policies eval --runs results/tables_medium_128 --against results/tables_medium --scenario decentralised --layout medium --out results/tables_medium_128/table
 
 plan-tables: setup
 	$(PY) bench/ppo_table.py $(TABLES_SMALL) --plan

@@ -69,6 +69,7 @@ NOT_RUN = {  # command prefix -> why it is not run here
     "make bench-marl": "a benchmark of days on 2 cores (bench/, figures in docs/marl.md)",
     "make bench-tables": "a benchmark of tens of CPU hours (bench/, figures in BENCHMARKS.md)",
     "make bench-anchors": "about 17 CPU hours of training (bench/, figures in docs/marl.md)",
+    "make bench-convergence": "about 2.5 CPU hours of training (bench/, figures in docs/ppo.md)",
     "make plan-": (
         "measures every config of a benchmark for minutes; tests/policies/test_cost.py and "
         "test_tables_smoke.py run one-config plans of both runners"
