@@ -513,8 +513,14 @@ def eval_main(argv: Sequence[str] | None = None, prog: str = "scalecomm eval") -
     args = parse(parser, argv)
     if not args.runs and not args.policy:
         parser.error("give --runs DIR and/or --policy FILE")
-    if args.against and not (args.runs and Path(args.against).is_dir()):
-        parser.error(f"--against {args.against}: needs --runs and a directory of runs")
+    if args.against:
+        against = Path(args.against)
+        rows = [key for key, _ in ev.LEARNED_ROWS if (against / key).is_dir()]
+        if not args.runs or not rows or against.resolve() == Path(args.runs).resolve():
+            parser.error(
+                f"--against {args.against}: needs --runs and another directory of runs "
+                "(<row>/seed<N>/ folders)"
+            )
 
     def body() -> int:
         import torch

@@ -320,10 +320,12 @@ def markdown(rows: list[dict], header: str = "") -> str:
             mark = "" if r["gain_source"] == "held-out" else " †"
             gain_text = f"{percent_text(gain)} %{mark}"
             seeds, error = r.get("seed_gains", {}), r.get("gain_se", math.nan)
-            # each seed's gain, then one seed's standard error: "+0.4 / +3.0 ± 1.2"
-            spread = " / ".join(percent_text(g) for g in seeds.values()) if len(seeds) > 1 else ""
-            spread += (" " if spread else "") + f"± {100 * error:.1f}" if error == error else ""
-            notes = ([spread] if spread else []) + ([] if r["converged"] else ["not flat"])
+            # each seed's gain, then the standard error of one seed's (not of their mean):
+            # "(+0.4 / +3.0, one seed ± 1.2; not flat)"
+            notes = [" / ".join(percent_text(g) for g in seeds.values())] if len(seeds) > 1 else []
+            if error == error:
+                notes = [", ".join(notes + [f"{'one seed ' if notes else ''}± {100 * error:.1f}"])]
+            notes += [] if r["converged"] else ["not flat"]
             gain_text += f" ({'; '.join(notes)})" if notes else ""
             if mark:
                 footnote = (
@@ -414,38 +416,55 @@ def same_seeds(here: dict, there: dict) -> tuple[dict, dict]:
     return cut(here), cut(there)
 
 
-def against_markdown(learned: dict[str, dict], other: dict[str, dict], other_root: Path) -> str:
+def against_rows(learned: dict[str, dict], other: dict[str, dict]) -> list[dict]:
     """Each learned row that ``other`` (the rows of another runs root: the same table trained
     at another budget, say) has too: here minus there on the seeds both have
     (:func:`same_seeds`), paired world by world (a row's figure on a world is the mean over
     those seeds, as in :func:`paired_markdown`). Twice the budget tied with the budget is what
-    "trained to convergence" means where a curve's last quarter is too noisy to say; a row
-    both roots lack is left out."""
-    labels = dict(LEARNED_ROWS)
-    lines = [
-        f"Against `{other_root}` (the same rows and seeds, the same held-out worlds), paired "
-        "world by world:",
-        "",
-        "| row | seeds | iterations here | mean here | iterations there | mean there "
-        "| here minus there (95 % CI) |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    header = len(lines)
-    for key in [k for k, _ in LEARNED_ROWS if k in learned and k in other]:
+    "trained to convergence" means where a curve's last quarter is too noisy to say. A row
+    either root lacks, or whose roots played other worlds, is left out; one whose roots share
+    no seed compares all of each (its ``seeds_here`` and ``seeds_there`` differ)."""
+    out = []
+    for key, label in LEARNED_ROWS:
+        if key not in learned or key not in other:
+            continue
         mine, theirs = same_seeds(learned[key], other[key])
         here = per_world_deliveries({}, {key: mine}).get(key)
         there = per_world_deliveries({}, {key: theirs}).get(key)
         if here is None or there is None or len(here) != len(there):
             continue  # evaluated on other worlds: nothing to pair
         mean, low, high = paired_difference(here, there)
-        verdict = "above" if low > 0 else "below" if high < 0 else "tied"
-        seeds = ", ".join(sorted(set(mine["seeds"]) | set(theirs["seeds"])))
+        out.append({
+            "key": key, "label": label,
+            "seeds_here": list(mine["seeds"]), "seeds_there": list(theirs["seeds"]),
+            "iterations_here": budgets_text(mine), "iterations_there": budgets_text(theirs),
+            "mean_here": float(here.mean()), "mean_there": float(there.mean()),
+            "difference": mean, "low": low, "high": high,
+            "verdict": "above" if low > 0 else "below" if high < 0 else "tied",
+        })  # fmt: skip
+    return out
+
+
+def against_markdown(rows: list[dict], other_root: Path) -> str:
+    """:func:`against_rows` as a markdown table."""
+    lines = [
+        f"Against `{other_root}` (the same rows, on the seeds both have, the same held-out "
+        "worlds), paired world by world:",
+        "",
+        "| row | seeds | iterations here | mean here | iterations there | mean there "
+        "| here minus there (95 % CI) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        seeds = ", ".join(r["seeds_here"])
+        if r["seeds_here"] != r["seeds_there"]:  # none shared: every seed of each
+            seeds = f"here {seeds}; there {', '.join(r['seeds_there'])}"
         lines.append(
-            f"| {labels[key]} | {seeds} | {budgets_text(mine)} | {here.mean():.2f} | "
-            f"{budgets_text(theirs)} | {there.mean():.2f} | "
-            f"{mean:+.2f} ({low:+.2f} .. {high:+.2f}, {verdict}) |"
+            f"| {r['label']} | {seeds} | {r['iterations_here']} | {r['mean_here']:.2f} | "
+            f"{r['iterations_there']} | {r['mean_there']:.2f} | {r['difference']:+.2f} "
+            f"({r['low']:+.2f} .. {r['high']:+.2f}, {r['verdict']}) |"
         )
-    if len(lines) == header:
+    if not rows:
         lines.append("| (no row of both roots on the same worlds) | | | | | | |")
     return "\n".join(lines) + "\n"
 
@@ -564,9 +583,11 @@ def write_table(
         f"world seeds {seed}..{seed + episodes - 1})\n",
     )
     text += "\n" + paired_markdown(ref, learned)
+    compared = None
     if against is not None:
         other = evaluate_runs(against, world, episodes, seed, sample, progress=False)
-        text += "\n" + against_markdown(learned, other, against)
+        compared = {"root": str(against), "rows": against_rows(learned, other)}
+        text += "\n" + against_markdown(compared["rows"], against)
     text += "".join(f"\n{line}\n" for line in mixed_phase1(runs, learned))
     notes = [revisions_note(f"row `{key}`", [runs / EVAL_ONLY.get(key, key) / name
                                               for name in entry["seeds"]])
@@ -577,6 +598,7 @@ def write_table(
         out.with_suffix(".md").write_text(text)
         iterations = {k: v["iterations"] for k, v in learned.items()}
         payload = {"command": command, "rows": rows, "iterations": iterations}
+        payload.update({"against": compared} if compared else {})
         out.with_suffix(".json").write_text(json.dumps(payload, indent=1))
         plot_table(rows, learned, out.with_suffix(".png"))
     return text

@@ -139,12 +139,12 @@ def best_candidate(runs: Path, policies: Sequence[Path] = ()) -> Candidate:
 
 def portable(path: str | Path) -> str:
     """``path`` as a verdict keeps it: relative to :data:`REPO` when inside it (the verdict
-    is committed under results/, and another clone has the repository elsewhere), else as
-    given (a runs root of the machine that trained it)."""
+    is committed under results/, and another clone has the repository elsewhere), else
+    absolute (a runs root of the machine that trained it)."""
     try:
         return str(Path(path).resolve().relative_to(REPO))
     except ValueError:
-        return str(path)
+        return str(Path(path).resolve())
 
 
 def compare_with_shipped(

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from policies.evaluate_policy import markdown, table_rows
+from policies.evaluate_policy import convergence, markdown, table_rows
 from policies.learning_curves import last_quarter_fit, last_quarter_gain
 
 
@@ -79,7 +79,7 @@ def test_a_row_of_several_seeds_shows_each_seeds_gain_so_one_noisy_seed_is_seen(
     }
     (row,) = table_rows({}, learned)
     assert list(row["seed_gains"]) == ["seed0", "seed1"] and not row["converged"]
-    assert "| +4.5 % (+0.0 / +9.1 ± 0.0; not flat) |" in markdown([row])
+    assert "| +4.5 % (+0.0 / +9.1, one seed ± 0.0; not flat) |" in markdown([row])
 
 
 def test_the_gains_standard_error_is_the_scatter_of_gains_of_flat_noisy_runs():
@@ -97,3 +97,21 @@ def test_the_gains_standard_error_is_the_scatter_of_gains_of_flat_noisy_runs():
     assert 0.010 < gains.std() < 0.014
     two_points = _history(np.arange(1.0, 101.0), every=20)  # at 80 and 100: a gain, no error
     assert math.isnan(last_quarter_fit(two_points, "eval/deliveries")[1])
+
+
+def test_the_rows_error_is_the_root_mean_square_of_its_seeds_and_skips_a_seed_without_one():
+    rng = np.random.default_rng(2)
+    quiet = _history(30 + rng.normal(0, 0.2, 64), every=4)
+    loud = _history(30 + rng.normal(0, 1.0, 64), every=4)
+    two_points = _history(np.full(100, 30.0), every=20)  # 80 and 100 in range: no error
+    a, b = (last_quarter_fit(h, "eval/deliveries")[1] for h in (quiet, loud))
+    assert a < b / 2  # the two seeds' errors differ, so a plain mean would not pass below
+    both = convergence({"seed0": quiet, "seed1": loud})
+    assert math.isclose(both["gain_se"], math.sqrt((a * a + b * b) / 2))
+    one = convergence({"seed0": quiet, "seed1": two_points})
+    assert math.isclose(one["gain_se"], a) and len(one["seed_gains"]) == 2
+    kpi = dict(deliveries=30.0, unassigned_pct=1.0, idle_pct=2.0, conflicts=0.0, collisions=0.0)
+    learned = {"none": {"seeds": {"seed0": [kpi], "seed1": [kpi]},
+                        "histories": {"seed0": quiet, "seed1": loud}}}  # fmt: skip
+    (row,) = table_rows({}, learned)
+    assert f"one seed ± {100 * both['gain_se']:.1f}" in markdown([row])

@@ -86,6 +86,14 @@ def test_a_better_candidate_is_shipped_with_its_copies_and_a_worse_one_is_not(
     assert shipped.with_name(shipped.name + ".onnx").read_bytes() != b"a stale copy"
     verdict = json.loads((runs / "ship.json").read_text())
     assert verdict["written"] and verdict["first_seed"] == TEST_SEED and verdict["low"] > 0
+    assert verdict["shipped"] == str(shipped.resolve())  # outside the repository: absolute
+    # against the repository's own shipped file (no --write: it is only read)
+    assert ship_main(["--runs", str(runs), *WORLD, "--episodes", "2"]) == 0
+    capsys.readouterr()
+    assert json.loads((runs / "ship.json").read_text())["shipped"] == str(TRAINED.relative_to(REPO))
+    assert verdict["candidate"]["path"] == str(
+        (runs / "scalecomm" / "seed0" / "policy.pt").resolve()
+    )
     # the same file against itself: no gain, kept
     assert ship_main([*argv, "--write"]) == 0
     assert capsys.readouterr().out.startswith("keep: ")
