@@ -83,6 +83,21 @@ EVAL_ONLY = {"masked": "scalecomm"}
 """Rows that evaluate another row's runs another way (``masked``: no robot hears a peer)."""
 NO_MESSAGE_ROWS = ("random", "greedy", "job", "none", "nomsg", "masked", "none-gru")
 """Rows in which no robot uses a message: the best of them is what communication must beat."""
+
+
+def same_memory_baseline(row: str) -> str | None:
+    """The no-message row with ``row``'s memory (``none-gru`` for a recurrent row, ``none`` for
+    a feed-forward one), or None for a row that sends no message or is not trained here.
+
+    The best no-message row mixes two effects in a GRU row's gain, the memory's and the
+    messages'; only against the policy with the same memory and no messages is the gain the
+    messages' alone.
+    """
+    if row in NO_MESSAGE_ROWS or row not in TABLE_ROWS:
+        return None
+    return "none-gru" if "--recurrent" in TABLE_ROWS[row][1] else "none"
+
+
 CEILING = "planner"
 PAPER = {
     "simclr": (35.30, 2.57, 44.46),
@@ -361,8 +376,10 @@ def per_world_deliveries(
 
 
 def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) -> str:
-    """Every row minus SCALE-COMM, minus the best no-message row and minus the auction (the
-    decentralised rule a learned policy must beat: it talks too, in explicit bids), paired world
+    """Every row minus SCALE-COMM, minus the best no-message row, minus the auction (the
+    decentralised rule a learned policy must beat: it talks too, in explicit bids) and, for a
+    message row, minus the no-message row of the same memory (:func:`same_memory_baseline`),
+    paired world
     by world (:func:`per_world_deliveries`), with 95 % Student t intervals over the worlds; a row
     is above/below another only if the interval excludes zero. The intervals are over worlds for
     these trained policies: how much training seeds differ is the table's "seed sd" column."""
@@ -385,14 +402,15 @@ def paired_markdown(reference: dict[str, list[dict]], learned: dict[str, dict]) 
         f"the mean over its seeds); the best no-message row is **{best}**.",
         "",
         "| row | mean | minus scalecomm (95 % CI) | minus best no-message (95 % CI) "
-        "| minus auction (95 % CI) |",
-        "|---|---|---|---|---|",
+        "| minus auction (95 % CI) | minus no messages, same memory (95 % CI) |",
+        "|---|---|---|---|---|---|",
     ]
     labels = dict(REFERENCE_ROWS + LEARNED_ROWS)
     for row in [k for k, _ in REFERENCE_ROWS + LEARNED_ROWS if k in values]:
         lines.append(
             f"| {labels[row]} | {values[row].mean():.2f} | {versus(row, 'scalecomm')} | "
-            f"{versus(row, best)} | {versus(row, 'auction')} |"
+            f"{versus(row, best)} | {versus(row, 'auction')} | "
+            f"{versus(row, same_memory_baseline(row))} |"
         )
     return "\n".join(lines) + "\n"
 

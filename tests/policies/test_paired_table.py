@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from policies.evaluate_policy import paired_markdown
+from policies.evaluate_policy import paired_markdown, same_memory_baseline
 from sim_world.stats import paired_difference
 
 
@@ -30,13 +30,14 @@ def test_rows_are_paired_against_scalecomm_the_best_no_message_row_and_the_aucti
     text = paired_markdown(reference, learned)
     assert "the best no-message row is **nomsg**" in text
     assert "minus auction (95 % CI)" in text.splitlines()[2]
-    label, mean, vs_scalecomm, vs_best, vs_auction = _row(
+    label, mean, vs_scalecomm, vs_best, vs_auction, vs_same_memory = _row(
         text, "DIAL: SCALE-COMM init, receivers' gradient into the messages"
     )
     assert mean == "21.50"
     assert vs_scalecomm.startswith("+2.00 (") and "above" in vs_scalecomm
     assert vs_best.startswith("+4.00 (") and "above" in vs_best
     assert vs_auction.startswith("+2.00 (") and "above; +10.3%" in vs_auction
+    assert vs_same_memory == "-"  # no `none` row to pair with
     # SCALE-COMM against the auction: +0.1 / -0.1 alternating, so the interval holds zero
     assert "tied" in _row(text, "SCALE-COMM (the paper's recipe)")[4]
     assert _row(text, "decentralised auction (explicit bids)")[4] == "-"
@@ -69,3 +70,39 @@ def test_pairs_are_worlds_not_seed_copies_of_the_reference_rows():
     )
     vs_scalecomm = _row(text, "DIAL: SCALE-COMM init, receivers' gradient into the messages")[2]
     assert vs_scalecomm != "-" and "above" in vs_scalecomm
+
+
+def test_a_message_row_is_paired_with_the_no_message_row_of_its_own_memory():
+    """A GRU message row's gain over the best no-message row mixes memory and messages; the
+    last column pairs it with ``none-gru``, a feed-forward one with ``none``, and no-message
+    or reference rows get none."""
+    worlds = np.arange(20.0)
+    noise = np.tile([0.1, -0.1], 10)
+    reference = {"auction": _episodes(worlds + 10)}
+    learned = {
+        "none": {"seeds": {"seed0": _episodes(worlds + 12)}},
+        "none-gru": {"seeds": {"seed0": _episodes(worlds + 9 + noise)}},
+        "scalecomm": {"seeds": {"seed0": _episodes(worlds + 11 + noise)}},
+        "scalecomm-gru": {"seeds": {"seed0": _episodes(worlds + 10)}},
+    }
+    text = paired_markdown(reference, learned)
+    assert "minus no messages, same memory (95 % CI)" in text.splitlines()[2]
+    gru = _row(text, "SCALE-COMM, GRU")
+    assert gru[3].startswith("-2.00 (") and "below" in gru[3]  # against the best, `none`
+    assert gru[5].startswith("+1.00 (") and "above" in gru[5]  # against `none-gru`
+    feed_forward = _row(text, "SCALE-COMM (the paper's recipe)")
+    assert feed_forward[5].startswith("-1.00 (") and "below" in feed_forward[5]
+    for label in (
+        "no messages, GRU",
+        "no messages (method none)",
+        "decentralised auction (explicit bids)",
+    ):
+        assert _row(text, label)[5] == "-", label
+
+
+def test_the_same_memory_baseline_follows_the_rows_flags():
+    assert same_memory_baseline("dial-gru") == "none-gru"
+    assert same_memory_baseline("cacl") == "none"
+    assert same_memory_baseline("none-gru") is None
+    assert same_memory_baseline("masked") is None
+    assert same_memory_baseline("auction") is None
