@@ -17,6 +17,7 @@ import array
 import json
 import re
 import sys
+import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -305,6 +306,29 @@ def ends_on_shutdown(context=None) -> Iterator[None]:
     except Exception:
         if rclpy.ok(context=context):
             raise
+
+
+@contextmanager
+def signals_end_between_callbacks() -> Iterator[threading.Event]:
+    """Ctrl-C (and SIGTERM) end the node between two callbacks, never inside one.
+
+    Python's own SIGINT handler raises KeyboardInterrupt wherever the main thread happens to be;
+    for a node that writes a file from its callbacks that can be halfway through a write (CI saw
+    the recorder lose a whole chunk so: mcap's writer had emptied the chunk's buffer, not yet
+    written it). Entered before ``rclpy.init``, this installs handlers that only set the event
+    it yields; rclpy's handlers, installed by ``init``, call them after shutting the context
+    down, so the node's loop ends at its next ``spin_once``. The event also holds a signal
+    that came before rclpy's handlers were in place. The previous handlers are back on exit."""
+    import signal
+
+    stop = threading.Event()
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in signals}
+    try:
+        yield stop
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 EXECUTORS = ("events", "single")

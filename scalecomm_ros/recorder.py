@@ -5,8 +5,10 @@ the graph (re-discovered periodically), and hands the bytes to a
 :class:`~scalecomm_ros.mcap_writer.Recorder`, which writes the file (rosbag2 layout, chunked for
 crash safety, size and duration limits, split files).
 
-SIGINT / SIGTERM close the file properly: rclpy's signal handlers shut the context down, spinning
-ends and ``main`` finishes the file (chunk, summary, footer) before exiting. On a limit without
+SIGINT / SIGTERM close the file properly: they end the recording between two callbacks, never
+inside a write (:func:`~scalecomm_ros.common.signals_end_between_callbacks`); rclpy's signal
+handlers shut the context down, spinning ends and ``main`` finishes the file (chunk, summary,
+footer) before exiting. On a limit without
 ``--split`` the node exits with code 0.
 """
 
@@ -23,7 +25,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 
 from scalecomm_ros import diagnostics, mcap_io
-from scalecomm_ros.common import parse_own_args, run_node
+from scalecomm_ros.common import parse_own_args, run_node, signals_end_between_callbacks
 from scalecomm_ros.diagnostics import WARN, Diagnostics
 from scalecomm_ros.mcap_writer import DEFAULT_CHUNK_SIZE, Recorder, qos_profiles_yaml
 from sim_world.arguments import number
@@ -234,16 +236,17 @@ def main(argv: Sequence[str] | None = None, prog: str | None = None) -> int:
         )
 
     def record(node: RecorderNode) -> int:
-        # A signal ends the recording between two chunks' worth of callbacks: the recorder
-        # itself is consistent and gets closed below.
-        while rclpy.ok() and not recorder.stopped:
+        # A signal ends the recording between two callbacks (signals_end_between_callbacks):
+        # the recorder itself is consistent and gets closed below.
+        while rclpy.ok() and not recorder.stopped and not signalled.is_set():
             rclpy.spin_once(node, timeout_sec=0.2)
         if recorder.stopped:
             node.get_logger().info("limit reached, recording stopped")
         return 0
 
     try:
-        run_node(make_node, record, ["recorder", *argv])
+        with signals_end_between_callbacks() as signalled:
+            run_node(make_node, record, ["recorder", *argv])
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

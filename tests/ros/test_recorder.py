@@ -334,3 +334,27 @@ def test_sigkill_keeps_every_written_chunk(procs, talker, tmp_path):
         _assert_latent_equal(latents[i], i)
         _assert_scan_equal(scans[i], i)
     assert got[-1].log_time_ns <= time.time_ns()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_inside_a_chunks_write_loses_nothing(procs, talker, tmp_path, sig):
+    """The signal arrives while the third chunk is being written (tests/ros/interrupted_recorder):
+    the recorder finishes that chunk, closes the file, and the file holds every message it
+    says it recorded."""
+    path = tmp_path / "run.mcap"
+    recorder = procs(
+        *[PYTHON, "-m", "tests.ros.interrupted_recorder", "--interrupt-at", "3"],
+        *["--signal", sig, "-o", path, LATENT_TOPIC, SCAN_TOPIC],
+        *"--progress --flush-interval 0.1 --discovery-period 0.2".split(),
+    )
+    talker(*"--kind latent --kind scan --count 400 --rate 100 --wait-subscribers 1".split())
+    assert recorder.wait(timeout=30) == 0, recorder.output()
+    lines = recorder.output().splitlines()
+    line = next(ln for ln in lines if ln.startswith("recorded "))
+    written = int(line.split()[1])
+    assert written > 0 and path.read_bytes().endswith(MCAP_MAGIC)
+    got = list(mcap_io.read_messages(path, decode=None))
+    assert len(got) == written
+    flushed = [_flushed(ln) for ln in lines if _flushed(ln) >= 0]
+    assert len(flushed) >= 3 and flushed[-1] == written  # the interrupted chunk was written
